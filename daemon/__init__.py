@@ -1,0 +1,1 @@
+"""visemespace daemon: the viseme-space core (layouts, stabilisation, PCA, FAPs), the live service and the CLI."""

@@ -1,0 +1,5 @@
+"""``python -m visemespace.daemon`` is the ``visemespace`` command."""
+
+from .cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,145 @@
+"""Recordings of marker trajectories: one in-memory form, readers and writers per file format.
+
+``load_recording(path)`` chooses the reader by suffix (``.c3d``, ``.csv``, ``.trc``, ``.vsj`` journal);
+``save_recording(rec, path)`` the writer (``.c3d``, ``.csv``). A gap is NaN in memory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+UNIT_SCALE = {"mm": 1.0, "cm": 10.0, "m": 1000.0}  # millimetres per unit
+
+
+class RecordingError(ValueError):
+    """A recording that cannot be read, or asked for something it does not hold."""
+
+
+@dataclass(frozen=True, eq=False)
+class Recording:
+    """Marker trajectories of one take.
+
+    Attributes:
+        labels: marker labels, (n_markers,).
+        positions: (n_frames, n_markers, 3) float64; NaN where a marker is missing.
+        rate: frames per second.
+        units: ``mm``, ``cm`` or ``m``.
+        frame_numbers: (n_frames,) int64, the source's frame numbers (0-based, consecutive for files).
+        times: (n_frames,) float64 seconds from the start of the take.
+        name: a short name (the file name without suffix for files).
+        warnings: what a reader found odd but could work around.
+    """
+
+    labels: tuple[str, ...]
+    positions: np.ndarray
+    rate: float
+    units: str = "mm"
+    frame_numbers: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    times: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    name: str = ""
+    warnings: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        pos = np.asarray(self.positions, dtype=np.float64)
+        if pos.ndim != 3 or pos.shape[2] != 3 or pos.shape[1] != len(self.labels):
+            raise RecordingError(
+                f"positions must be (n_frames, {len(self.labels)}, 3), got {tuple(pos.shape)}"
+            )
+        if self.units not in UNIT_SCALE:
+            raise RecordingError(f"unknown units {self.units!r} (expected one of mm, cm, m)")
+        if not self.rate > 0:
+            raise RecordingError(f"frame rate must be positive, got {self.rate}")
+        if len(set(self.labels)) != len(self.labels):
+            dup = sorted({x for x in self.labels if self.labels.count(x) > 1})
+            raise RecordingError(f"duplicate marker labels: {', '.join(dup)}")
+        object.__setattr__(self, "positions", pos)
+        n = pos.shape[0]
+        if len(self.frame_numbers) != n:
+            object.__setattr__(self, "frame_numbers", np.arange(n, dtype=np.int64))
+        if len(self.times) != n:
+            object.__setattr__(self, "times", np.arange(n, dtype=np.float64) / self.rate)
+        object.__setattr__(self, "labels", tuple(self.labels))
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.positions.shape[0])
+
+    @property
+    def n_markers(self) -> int:
+        return int(self.positions.shape[1])
+
+    @property
+    def duration(self) -> float:
+        return self.n_frames / self.rate
+
+    def converted(self, units: str) -> Recording:
+        """The same take in ``units``."""
+        if units not in UNIT_SCALE:
+            raise RecordingError(f"unknown units {units!r} (expected one of mm, cm, m)")
+        if units == self.units:
+            return self
+        scale = UNIT_SCALE[self.units] / UNIT_SCALE[units]
+        return replace(self, positions=self.positions * scale, units=units)
+
+    def indices(self, labels: tuple[str, ...] | list[str]) -> np.ndarray:
+        """Column indices of ``labels``; ``RecordingError`` naming every label not in the take."""
+        where = {label: i for i, label in enumerate(self.labels)}
+        missing = [label for label in labels if label not in where]
+        if missing:
+            raise RecordingError(f"{self.name or 'recording'} has no marker(s) {', '.join(missing)}")
+        return np.array([where[label] for label in labels], dtype=np.intp)
+
+    def select(self, labels: tuple[str, ...] | list[str]) -> np.ndarray:
+        """(n_frames, len(labels), 3) positions of ``labels``."""
+        return self.positions[:, self.indices(labels), :]
+
+    def slice(self, start: int, stop: int) -> Recording:
+        """Frames ``start:stop``."""
+        return replace(
+            self,
+            positions=self.positions[start:stop],
+            frame_numbers=self.frame_numbers[start:stop],
+            times=self.times[start:stop],
+        )
+
+
+def load_recording(path: str | Path, *, units: str | None = None) -> Recording:
+    """Read a recording by its suffix; with ``units``, convert to them.
+
+    Raises:
+        RecordingError: unknown suffix, unreadable or malformed file.
+        FileNotFoundError: no such file.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"no such recording: {p}")
+    suffix = p.suffix.lower()
+    if suffix == ".csv":
+        from .csv import read_csv as reader
+    elif suffix == ".c3d":
+        from .c3d import read_c3d as reader
+    elif suffix == ".trc":
+        from .trc import read_trc as reader
+    elif suffix == ".vsj":
+        from .journal import read_journal as reader
+    else:
+        raise RecordingError(f"{p}: unknown recording format {suffix!r} (expected .c3d, .csv, .trc or .vsj)")
+    rec = reader(p)
+    return rec.converted(units) if units else rec
+
+
+def save_recording(rec: Recording, path: str | Path) -> Path:
+    """Write ``rec`` as ``.c3d`` or ``.csv`` by the suffix of ``path``."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix == ".csv":
+        from .csv import write_csv as writer
+    elif suffix == ".c3d":
+        from .c3d import write_c3d as writer
+    else:
+        raise RecordingError(f"{p}: cannot write {suffix!r} (expected .c3d or .csv)")
+    writer(rec, p)
+    return p

@@ -1,0 +1,79 @@
+"""Source URL parsing shared by every driver: strict options, clear errors."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+from urllib.parse import parse_qsl, urlsplit
+
+
+class SourceURLError(ValueError):
+    """A source URL that names an unknown scheme, option or value."""
+
+
+@dataclass(frozen=True)
+class SourceURL:
+    """A parsed source URL.
+
+    Attributes:
+        raw: the URL as given.
+        scheme: ``vicon``, ``qtm``, ``osc``, ``serial``, ``file`` ...
+        host: host part (empty when the scheme has none).
+        port: port, or None when not given.
+        path: path part (``file://`` and ``serial:`` use it).
+        query: options as given, ``{name: value}``.
+    """
+
+    raw: str
+    scheme: str
+    host: str
+    port: int | None
+    path: str
+    query: Mapping[str, str]
+
+    @classmethod
+    def parse(cls, url: str) -> SourceURL:
+        if ":" not in url:
+            raise SourceURLError(f"{url!r} is not a source URL (expected SCHEME://..., e.g. vicon://host:801)")
+        parts = urlsplit(url)
+        scheme = parts.scheme.lower()
+        try:
+            port = parts.port
+        except ValueError as exc:
+            raise SourceURLError(f"{url!r}: bad port ({exc})") from None
+        query: dict[str, str] = {}
+        for key, value in parse_qsl(parts.query, keep_blank_values=True, strict_parsing=False):
+            if key in query:
+                raise SourceURLError(f"{url!r}: option {key!r} given twice")
+            query[key] = value
+        return cls(url, scheme, parts.hostname or "", port, parts.path, query)
+
+    def options(self, spec: Mapping[str, tuple[Callable[[str], Any], Any]]) -> dict[str, Any]:
+        """Convert the query options by ``spec = {name: (converter, default)}``; unknown names are errors."""
+        unknown = sorted(set(self.query) - set(spec))
+        if unknown:
+            allowed = ", ".join(sorted(spec)) or "none"
+            raise SourceURLError(
+                f"{self.raw!r}: unknown option(s) {', '.join(unknown)} for {self.scheme}:// (allowed: {allowed})"
+            )
+        out: dict[str, Any] = {}
+        for name, (convert, default) in spec.items():
+            if name in self.query:
+                try:
+                    out[name] = convert(self.query[name])
+                except (TypeError, ValueError) as exc:
+                    raise SourceURLError(f"{self.raw!r}: bad value for {name}: {exc}") from None
+            else:
+                out[name] = default
+        return out
+
+
+def parse_bool(text: str) -> bool:
+    """``1/0``, ``true/false``, ``yes/no``, ``on/off``."""
+    value = text.strip().lower()
+    if value in ("1", "true", "yes", "on"):
+        return True
+    if value in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"{text!r} is not a boolean")

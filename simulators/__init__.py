@@ -1,0 +1,28 @@
+"""Simulators: servers that replay a recording over a real capture protocol.
+
+Each protocol module exposes a class ``<Name>Simulator(recording, options)`` with ``start()`` (serve in a
+background thread, returns the bound port), ``stop()``, ``serve_forever()`` and ``port``. They share the
+pacing and fault injection of :mod:`visemespace.simulators.replay`, and their wire codec with the driver.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+#: protocol name -> (module, class)
+PROTOCOLS: dict[str, tuple[str, str]] = {
+    "vicon": ("vicon", "ViconSimulator"),
+    "qtm": ("qtm", "QTMSimulator"),
+    "osc": ("osc", "OSCSimulator"),
+    "serial": ("serial_line", "SerialSimulator"),
+}
+
+
+def simulator_class(protocol: str) -> Any:
+    """The simulator class for ``protocol``; ``ValueError`` naming the known ones otherwise."""
+    try:
+        module_name, class_name = PROTOCOLS[protocol]
+    except KeyError:
+        raise ValueError(f"unknown protocol {protocol!r} (known: {', '.join(sorted(PROTOCOLS))})") from None
+    return getattr(importlib.import_module(f"{__name__}.{module_name}"), class_name)

@@ -1,0 +1,40 @@
+"""Shared fixtures: where the shared data lives, free loopback ports, deadlines instead of sleeps."""
+
+from __future__ import annotations
+
+import socket
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SHARED_DATA = ROOT.parent / "shared" / "data" / "animface"
+
+
+@pytest.fixture
+def animface() -> Path:
+    """The folder of the real AnimFace recordings; the test is skipped where it is absent."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"shared data not found at {SHARED_DATA}")
+    return SHARED_DATA
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A loopback port the OS just handed out (TCP by default, UDP with ``socket.SOCK_DGRAM``)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_until(predicate: Callable[[], object], timeout: float = 5.0, interval: float = 0.005) -> object:
+    """Poll ``predicate`` until it returns a truthy value or ``timeout`` passes (then fail the test)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"condition not met within {timeout} s: {predicate}")
+        time.sleep(interval)
