@@ -106,8 +106,14 @@ class Recording:
         )
 
 
-def load_recording(path: str | Path, *, units: str | None = None) -> Recording:
+def load_recording(
+    path: str | Path, *, units: str | None = None, assume_units: str | None = None
+) -> Recording:
     """Read a recording by its suffix; with ``units``, convert to them.
+
+    ``assume_units`` is the unit of a file that does not say its own (a CSV without ``# units``, a TRC or
+    C3D without a units entry); it is passed to the readers of those formats. ``units`` converts the
+    result, whatever the file's units were.
 
     Raises:
         RecordingError: unknown suffix, unreadable or malformed file.
@@ -117,17 +123,25 @@ def load_recording(path: str | Path, *, units: str | None = None) -> Recording:
     if not p.exists():
         raise FileNotFoundError(f"no such recording: {p}")
     suffix = p.suffix.lower()
+    rec: Recording
     if suffix == ".csv":
-        from .csv import read_csv as reader
+        from .csv import read_csv
+
+        rec = read_csv(p, assume_units=assume_units)
     elif suffix == ".c3d":
-        from .c3d import read_c3d as reader
+        from .c3d import read_c3d
+
+        rec = read_c3d(p, assume_units=assume_units)
     elif suffix == ".trc":
-        from .trc import read_trc as reader
+        from .trc import read_trc
+
+        rec = read_trc(p, assume_units=assume_units)
     elif suffix == ".vsj":
-        from .journal import read_journal as reader
+        from .journal import read_journal
+
+        rec = read_journal(p)
     else:
         raise RecordingError(f"{p}: unknown recording format {suffix!r} (expected .c3d, .csv, .trc or .vsj)")
-    rec = reader(p)
     return rec.converted(units) if units else rec
 
 

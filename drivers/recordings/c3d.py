@@ -1,0 +1,392 @@
+"""C3D recordings: read through ``ezc3d``, with a built-in point reader for files ezc3d refuses.
+
+Reading:
+- labels from ``POINT:LABELS`` then the continuation groups ``LABELS2``, ``LABELS3`` ... (first
+  ``POINT:USED``); units from ``POINT:UNITS``; rate from ``POINT:RATE`` (else the header);
+- frame numbers are 0-based: the first frame is ``TRIAL:ACTUAL_START_FIELD`` when present, else the
+  header's first frame, minus 1 (C3D counts from 1);
+- a point whose residual word is negative, or whose coordinates are all exactly zero, is a gap (NaN).
+
+Real exports are sometimes non-conforming. Before ezc3d runs, the header and parameter section are
+scanned here (``scan_c3d``) and what is odd is reported (missing ``ANALOG`` / ``FORCE_PLATFORM`` groups,
+a parameter-block count that does not match, missing ``POINT:UNITS`` ...). If ezc3d refuses the file, it
+is retried with ezc3d's ``ignore_bad_formatting``; if that fails too, the points are read by the built-in
+reader (float and integer data, Intel and MIPS byte order). Every such step adds a line to
+``Recording.warnings`` and logs a warning.
+
+Writing (``write_c3d``) goes through ezc3d: float data, ``POINT:UNITS``/``RATE``/``LABELS``, the first
+frame number in the header, residual -1 for gaps.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import UNIT_SCALE, Recording, RecordingError
+
+log = logging.getLogger(__name__)
+
+BLOCK = 512
+PARAMETER_KEY = 0x50
+PROCESSORS = {84: "Intel", 85: "DEC", 86: "MIPS"}
+_UNIT_NAMES = {
+    "mm": "mm", "millimeter": "mm", "millimeters": "mm", "millimetre": "mm", "millimetres": "mm",
+    "cm": "cm", "centimeter": "cm", "centimeters": "cm", "centimetre": "cm", "centimetres": "cm",
+    "m": "m", "meter": "m", "meters": "m", "metre": "m", "metres": "m",
+}  # fmt: skip
+
+
+@dataclass
+class C3DScan:
+    """What the built-in scanner found in a C3D file's header and parameter section.
+
+    Attributes:
+        endian: ``"<"`` or ``">"``.
+        processor: 84 Intel, 85 DEC, 86 MIPS.
+        header: the header words that matter (``points``, ``analog_words``, ``first_frame``,
+            ``last_frame``, ``scale``, ``data_start``, ``analog_per_frame``, ``rate``).
+        groups: group name -> parameter name -> value (a list of str for text, a flat ndarray otherwise).
+        warnings: oddities found while scanning.
+    """
+
+    endian: str
+    processor: int
+    header: dict[str, Any]
+    groups: dict[str, dict[str, Any]] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    def param(self, group: str, name: str) -> Any:
+        return self.groups.get(group, {}).get(name)
+
+
+def _decode_value(raw: bytes, at: int, endian: str) -> tuple[Any, int]:
+    """One parameter value starting at its type byte; returns (value, index after the data)."""
+    dtype = struct.unpack_from("b", raw, at)[0]
+    ndim = raw[at + 1]
+    dims = list(raw[at + 2 : at + 2 + ndim])
+    at += 2 + ndim
+    size = {-1: 1, 1: 1, 2: 2, 4: 4}.get(dtype)
+    if size is None:
+        raise RecordingError(f"parameter data type {dtype} is not one of -1, 1, 2, 4")
+    count = int(np.prod(dims)) if dims else 1
+    data = raw[at : at + size * count]
+    if len(data) != size * count:
+        raise RecordingError("a parameter runs past the end of the file")
+    at += size * count
+    if dtype == -1:
+        if ndim <= 1:
+            return [data.decode("latin-1").strip()], at
+        width = dims[0]
+        if width == 0:
+            return [""] * int(np.prod(dims[1:])), at
+        return [data[i : i + width].decode("latin-1").strip() for i in range(0, len(data), width)], at
+    fmt = {1: "i1", 2: "i2", 4: "f4"}[dtype]
+    return np.frombuffer(data, dtype=np.dtype(endian + fmt)).astype(np.float64), at
+
+
+def scan_c3d(raw: bytes) -> C3DScan:
+    """Parse the header and parameter section of C3D bytes (no point data).
+
+    Raises:
+        RecordingError: not a C3D file, or a parameter section that cannot be walked at all.
+    """
+    if len(raw) < BLOCK + 4:
+        raise RecordingError("too short for a C3D file (no header and parameter blocks)")
+    param_block, key = raw[0], raw[1]
+    if key != PARAMETER_KEY:
+        raise RecordingError(f"not a C3D file (byte 2 is 0x{key:02x}, expected 0x50)")
+    pstart = (param_block - 1) * BLOCK
+    if param_block < 2 or pstart + 4 > len(raw):
+        raise RecordingError(f"C3D header points to parameter block {param_block}, outside the file")
+    n_blocks, processor = raw[pstart + 2], raw[pstart + 3]
+    if processor not in PROCESSORS:
+        raise RecordingError(f"unknown C3D processor type {processor} (expected 84, 85 or 86)")
+    endian = ">" if processor == 86 else "<"
+    w = struct.unpack_from(endian + "HHHHHH", raw, 2)
+    scale = struct.unpack_from(endian + "f", raw, 12)[0]
+    data_start, analog_per_frame = struct.unpack_from(endian + "HH", raw, 16)
+    rate = struct.unpack_from(endian + "f", raw, 20)[0]
+    header = {
+        "points": w[0], "analog_words": w[1], "first_frame": w[2], "last_frame": w[3],
+        "scale": scale, "data_start": data_start, "analog_per_frame": analog_per_frame, "rate": rate,
+    }  # fmt: skip
+    scan = C3DScan(endian, processor, header)
+    if processor == 85:
+        scan.warnings.append("DEC processor type (VAX floats)")
+
+    ids: dict[int, str] = {}
+    params: list[tuple[int, str, Any]] = []
+    at = pstart + 4
+    end_walk = len(raw)
+    while at + 2 <= end_walk:
+        name_len = abs(struct.unpack_from("b", raw, at)[0])
+        gid = struct.unpack_from("b", raw, at + 1)[0]
+        if name_len == 0 or gid == 0:
+            break
+        name = raw[at + 2 : at + 2 + name_len].decode("latin-1").strip().upper()
+        offset_at = at + 2 + name_len
+        if offset_at + 2 > len(raw):
+            scan.warnings.append("parameter section ends inside a record")
+            break
+        offset = struct.unpack_from(endian + "h", raw, offset_at)[0]
+        body = offset_at + 2
+        if gid < 0:
+            ids[-gid] = name
+        else:
+            try:
+                value, _ = _decode_value(raw, body, endian)
+            except RecordingError as exc:
+                scan.warnings.append(f"parameter {name} unreadable ({exc})")
+            else:
+                params.append((gid, name, value))
+        if offset <= 0:
+            break
+        at = offset_at + offset
+    walked_blocks = (at - pstart + BLOCK - 1) // BLOCK
+    if n_blocks and walked_blocks > n_blocks:
+        scan.warnings.append(
+            f"parameter section says {n_blocks} block(s) but its records run over {walked_blocks}"
+        )
+    for gid, name, value in params:
+        group = ids.get(gid)
+        if group is None:
+            scan.warnings.append(f"parameter {name} belongs to undeclared group {gid}")
+            continue
+        scan.groups.setdefault(group, {})[name] = value
+    for group in ids.values():
+        scan.groups.setdefault(group, {})
+    for required in ("POINT", "ANALOG", "FORCE_PLATFORM"):
+        if required not in scan.groups:
+            scan.warnings.append(f"no {required} group")
+    if "POINT" in scan.groups and "UNITS" not in scan.groups["POINT"]:
+        scan.warnings.append("no POINT:UNITS")
+    return scan
+
+
+def _first(value: Any) -> float | None:
+    """First number of a parameter value, or None."""
+    if value is None:
+        return None
+    arr = np.asarray(value, dtype=np.float64).ravel()
+    return float(arr[0]) if arr.size else None
+
+
+def _labels(groups: dict[str, dict[str, Any]], n_points: int, warnings: list[str]) -> tuple[str, ...]:
+    """POINT:LABELS, LABELS2, LABELS3 ... cut to ``n_points``, made unique and non-empty."""
+    point = groups.get("POINT", {})
+    labels: list[str] = list(point.get("LABELS") or [])
+    k = 2
+    while len(labels) < n_points and f"LABELS{k}" in point:
+        labels += list(point[f"LABELS{k}"])
+        k += 1
+    if len(labels) < n_points:
+        warnings.append(f"{n_points - len(labels)} point(s) have no label; named by index")
+    labels = [str(x).strip() for x in labels[:n_points]]
+    labels += [""] * (n_points - len(labels))
+    seen: dict[str, int] = {}
+    out = []
+    for i, label in enumerate(labels):
+        label = label or f"point{i + 1}"
+        if label in seen:
+            seen[label] += 1
+            new = f"{label}_{seen[label]}"
+            warnings.append(f"duplicate label {label!r} renamed {new!r}")
+            label = new
+        else:
+            seen[label] = 1
+        out.append(label)
+    return tuple(out)
+
+
+def _units(groups: dict[str, dict[str, Any]], assume: str | None, warnings: list[str]) -> str:
+    value = groups.get("POINT", {}).get("UNITS")
+    text = str(value[0]).strip().lower() if value else ""
+    if text in _UNIT_NAMES:
+        return _UNIT_NAMES[text]
+    fallback = assume or "mm"
+    warnings.append(f"POINT:UNITS {text!r} not understood; assumed {fallback}" if text
+                    else f"no POINT:UNITS; assumed {fallback}")  # fmt: skip
+    return fallback
+
+
+def _first_frame(groups: dict[str, dict[str, Any]], header_first: int) -> int:
+    """0-based number of the first frame: TRIAL:ACTUAL_START_FIELD (two 16-bit words) or the header."""
+    field_ = groups.get("TRIAL", {}).get("ACTUAL_START_FIELD")
+    if field_ is not None and len(field_) >= 1:
+        words = np.asarray(field_, dtype=np.float64).astype(np.int64) & 0xFFFF
+        start = int(words[0] + (words[1] << 16 if len(words) > 1 else 0))
+        if start >= 1:
+            return start - 1
+    return max(int(header_first) - 1, 0)
+
+
+def _mask_gaps(xyz: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    """NaN where ``residual`` (n_frames, n) < 0 or a point (n_frames, n, 3) is all zeros."""
+    gaps = (residual < 0) | np.all(xyz == 0.0, axis=2)
+    out = xyz.copy()
+    out[gaps] = np.nan
+    return out
+
+
+def _read_points_builtin(raw: bytes, scan: C3DScan) -> tuple[np.ndarray, np.ndarray]:
+    """(n_frames, n_points, 3) coordinates and (n_frames, n_points) residual words from C3D bytes."""
+    if scan.processor == 85:
+        raise RecordingError("the built-in C3D reader does not read DEC (VAX) floats")
+    h = scan.header
+    n_points = int(_first(scan.param("POINT", "USED")) or h["points"])
+    scale = _first(scan.param("POINT", "SCALE"))
+    scale = h["scale"] if scale is None else scale
+    start_block = int(_first(scan.param("POINT", "DATA_START")) or h["data_start"])
+    n_frames = h["last_frame"] - h["first_frame"] + 1
+    frames_param = _first(scan.param("POINT", "FRAMES"))
+    if frames_param is not None and frames_param > 0 and int(frames_param) != n_frames:
+        n_frames = int(frames_param) if frames_param > 65535 or n_frames <= 0 else n_frames
+    analog_words = int(h["analog_words"])
+    is_float = scale < 0
+    item = np.dtype(scan.endian + ("f4" if is_float else "i2"))
+    per_frame = 4 * n_points + analog_words
+    begin = (start_block - 1) * BLOCK
+    available = max((len(raw) - begin) // (item.itemsize * per_frame), 0) if per_frame else 0
+    if n_frames > available:
+        scan.warnings.append(f"file holds {available} of the {n_frames} frames its header announces")
+        n_frames = available
+    data = np.frombuffer(raw, dtype=item, count=n_frames * per_frame, offset=begin)
+    frames = data.reshape(n_frames, per_frame)[:, : 4 * n_points].astype(np.float64)
+    frames = frames.reshape(n_frames, n_points, 4)
+    xyz = frames[:, :, :3] * (1.0 if is_float else abs(scale))
+    fourth = frames[:, :, 3]
+    residual = np.where(fourth < 0, -1.0, 0.0) if is_float else fourth
+    return xyz, residual
+
+
+def _ezc3d_params(c: Any) -> dict[str, dict[str, Any]]:
+    groups: dict[str, dict[str, Any]] = {}
+    for gname in c["parameters"]:
+        group = c["parameters"][gname]
+        groups[gname] = {p: group[p]["value"] for p in group if p != "__METADATA__"}
+    return groups
+
+
+def read_c3d(path: str | Path, *, assume_units: str | None = None) -> Recording:
+    """Read the points of a C3D file (see the module docstring for the quirks handled).
+
+    Args:
+        path: the file.
+        assume_units: units of a file without a usable ``POINT:UNITS`` (default ``mm``, with a warning).
+
+    Raises:
+        RecordingError: neither ezc3d nor the built-in reader could read the points.
+    """
+    p = Path(path)
+    raw = p.read_bytes()
+    warnings: list[str] = []
+    scan: C3DScan | None
+    try:
+        scan = scan_c3d(raw)
+        warnings += scan.warnings
+    except RecordingError as exc:
+        scan = None
+        warnings.append(f"parameter section not understood by the built-in scanner ({exc})")
+
+    import ezc3d
+
+    xyz = residual = None
+    groups: dict[str, dict[str, Any]] = {}
+    header_rate = header_first = 0.0
+    errors = []
+    for ignore_bad in (False, True):
+        try:
+            c = ezc3d.c3d(str(p), ignore_bad_formatting=ignore_bad)
+        except Exception as exc:  # ezc3d raises RuntimeError/IndexError/... for malformed files
+            errors.append(f"{type(exc).__name__}: {exc}")
+            continue
+        if ignore_bad:
+            warnings.append(f"ezc3d refused the file ({errors[0]}); read with ignore_bad_formatting")
+        pts = np.asarray(c["data"]["points"], dtype=np.float64)  # (4, n_points, n_frames)
+        xyz = np.transpose(pts[:3], (2, 1, 0))
+        res = np.asarray(c["data"]["meta_points"]["residuals"], dtype=np.float64)
+        residual = res[0].T if res.size else np.zeros(xyz.shape[:2])
+        groups = _ezc3d_params(c)
+        header_rate = float(c["header"]["points"]["frame_rate"])
+        header_first = float(c["header"]["points"]["first_frame"]) + 1  # ezc3d counts from 0
+        break
+    if xyz is None or residual is None:
+        if scan is None:
+            raise RecordingError(f"{p}: not a readable C3D file ({'; '.join(errors)})")
+        try:
+            xyz, residual = _read_points_builtin(raw, scan)
+        except (RecordingError, ValueError) as exc:
+            raise RecordingError(
+                f"{p}: cannot read C3D points: ezc3d: {errors[0]}; built-in: {exc}"
+            ) from None
+        warnings.append(f"ezc3d could not read the file ({errors[-1]}); points read by the built-in reader")
+        groups = scan.groups
+        header_rate = float(scan.header["rate"])
+        header_first = float(scan.header["first_frame"])
+
+    if scan is not None:
+        # the scan sees the file as written; ezc3d adds default groups of its own
+        for gname in scan.groups:
+            groups.setdefault(gname, {})
+        for key, value in scan.groups.get("POINT", {}).items():
+            if key.startswith("LABELS"):
+                groups.setdefault("POINT", {}).setdefault(key, value)
+
+    n_points = xyz.shape[1]
+    labels = _labels(groups, n_points, warnings)
+    units = _units(scan.groups if scan is not None else groups, assume_units, warnings)
+    rate = _first(groups.get("POINT", {}).get("RATE")) or header_rate
+    if not rate or rate <= 0:
+        raise RecordingError(f"{p}: no usable frame rate in POINT:RATE or the header")
+    first = _first_frame(groups, int(header_first))
+    positions = _mask_gaps(xyz, residual)
+    for w in warnings:
+        log.warning("%s: %s", p, w)
+    n = positions.shape[0]
+    return Recording(
+        labels=labels,
+        positions=positions,
+        rate=float(rate),
+        units=units,
+        frame_numbers=np.arange(first, first + n, dtype=np.int64),
+        name=p.stem,
+        warnings=tuple(warnings),
+    )
+
+
+def write_c3d(rec: Recording, path: str | Path) -> None:
+    """Write ``rec`` as a float C3D through ezc3d; gaps get residual -1.
+
+    C3D frames are consecutive, so frames missing from ``rec.frame_numbers`` are written as gaps.
+    """
+    import ezc3d
+
+    if rec.units not in UNIT_SCALE:
+        raise RecordingError(f"unknown units {rec.units!r}")
+    frames = rec.frame_numbers
+    first = int(frames[0]) if len(frames) else 0
+    if len(frames) and np.any(np.diff(frames) <= 0):
+        raise RecordingError("frame numbers must increase to be written as C3D")
+    n_out = int(frames[-1] - first + 1) if len(frames) else 0
+    full = np.full((n_out, rec.n_markers, 3), np.nan)
+    full[frames - first] = rec.positions
+    if n_out != rec.n_frames:
+        log.info("%s: %d missing frame number(s) written as gaps", path, n_out - rec.n_frames)
+    gaps = ~np.all(np.isfinite(full), axis=2)  # (n_out, n)
+    c = ezc3d.c3d()
+    c["parameters"]["POINT"]["RATE"]["value"] = [float(rec.rate)]
+    c["parameters"]["POINT"]["LABELS"]["value"] = list(rec.labels)
+    c.add_parameter("POINT", "UNITS", rec.units)
+    pts = np.ones((4, rec.n_markers, n_out))
+    pts[:3] = np.transpose(np.where(gaps[:, :, None], 0.0, full), (2, 1, 0))
+    c["data"]["points"] = pts
+    residuals = np.where(gaps, -1.0, 0.0).T[None, :, :]
+    c["data"]["meta_points"] = {"residuals": residuals}
+    c["header"]["points"]["first_frame"] = first
+    c.write(str(path))
