@@ -1,0 +1,296 @@
+"""The daemon config: a TOML file loaded into frozen dataclasses, unknown keys rejected.
+
+```toml
+[source]                 # where marker frames come from
+url = "vicon://192.168.1.10:801?subject=face"
+layout = "layouts/facial-sing.toml"     # optional: checked against the model at start
+[model]
+path = "models/face.npz"
+[publish.zmq]            # ZeroMQ PUB, topics "fap" and "status"
+endpoint = "tcp://127.0.0.1:5570"
+hwm = 1000
+[publish.osc]            # one OSC bundle per frame over UDP
+host = "127.0.0.1"
+port = 9570
+style = "array"          # array | named
+[publish.fap]            # a .fap file written while running
+path = "out/live.fap"
+[control]                # REP socket: status, neutral, reload
+endpoint = "tcp://127.0.0.1:5571"
+[record]                 # the raw capture journal (.vsj): a file, or a folder for one file per run
+path = "captures/"
+[pipeline]
+hold_time = 0.5
+overload = "keep"        # keep | drop-oldest
+queue = 65536
+```
+
+A section that is absent takes its defaults: ZMQ and control on their default endpoints, no OSC, no
+``.fap`` file, no journal. Every section but ``[source]`` and ``[model]`` has ``enabled = true|false``.
+Relative paths are relative to the folder of the config file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+DEFAULT_ZMQ = "tcp://127.0.0.1:5570"
+DEFAULT_CONTROL = "tcp://127.0.0.1:5571"
+DEFAULT_OSC_PORT = 9570
+OVERLOAD_POLICIES = ("keep", "drop-oldest")
+OSC_STYLES = ("array", "named")
+DEFAULT_QUEUE = {"keep": 65536, "drop-oldest": 8}
+
+
+class ConfigError(ValueError):
+    """A daemon config that cannot be used: unknown key, wrong type, bad value."""
+
+
+@dataclass(frozen=True)
+class SourceConfig:
+    """``[source]``: the source URL and, optionally, the marker layout checked against the model."""
+
+    url: str = ""
+    layout: Path | None = None
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """``[model]``: the trained model file."""
+
+    path: Path | None = None
+
+
+@dataclass(frozen=True)
+class ZmqConfig:
+    """``[publish.zmq]``: the PUB socket. ``hwm`` is ZMQ_SNDHWM (messages queued per subscriber);
+    ``sndbuf`` the kernel send buffer in bytes (0: the OS default)."""
+
+    enabled: bool = True
+    endpoint: str = DEFAULT_ZMQ
+    hwm: int = 1000
+    sndbuf: int = 0
+
+
+@dataclass(frozen=True)
+class OscConfig:
+    """``[publish.osc]``: UDP destination and message style (``array`` or ``named``)."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: int = DEFAULT_OSC_PORT
+    style: str = "array"
+
+
+@dataclass(frozen=True)
+class FapFileConfig:
+    """``[publish.fap]``: a ``.fap`` file written while running; ``fps`` for its header when the source
+    does not report its rate (0: take the source's rate, else 60)."""
+
+    enabled: bool = False
+    path: Path | None = None
+    fps: float = 0.0
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """``[control]``: the REP socket answering ``status``, ``neutral`` and ``reload``."""
+
+    enabled: bool = True
+    endpoint: str = DEFAULT_CONTROL
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """``[record]``: the raw capture journal. ``path`` ending in ``.vsj`` is the file; anything else is a
+    folder that gets one ``capture-YYYYmmdd-HHMMSS.vsj`` per run."""
+
+    enabled: bool = False
+    path: Path | None = None
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """``[pipeline]``: head-hold time, overload policy and queue size between capture and worker.
+
+    ``keep``: a large queue; capture never waits, and a frame arriving at a full queue is dropped and
+    counted (``queue_full``). ``drop-oldest``: a short queue; the oldest waiting frame makes room and is
+    counted (``dropped``), so latency stays bounded under overload.
+    """
+
+    hold_time: float = 0.5
+    overload: str = "keep"
+    queue: int = 0  # 0: the policy's default
+
+    @property
+    def queue_size(self) -> int:
+        return self.queue or DEFAULT_QUEUE[self.overload]
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole daemon config. ``path`` is the file it came from (None for built-in defaults)."""
+
+    source: SourceConfig = field(default_factory=SourceConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    zmq: ZmqConfig = field(default_factory=ZmqConfig)
+    osc: OscConfig = field(default_factory=OscConfig)
+    fap: FapFileConfig = field(default_factory=FapFileConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    path: Path | None = None
+
+    @classmethod
+    def default(cls, source_url: str = "", model_path: str | Path | None = None, **sections: Any) -> Config:
+        """The built-in defaults (ZMQ and control on their default endpoints), for in-process use.
+
+        ``sections`` replace whole sections by name, e.g. ``zmq=ZmqConfig(endpoint="tcp://127.0.0.1:*")``.
+        """
+        cfg = cls(
+            source=SourceConfig(url=source_url),
+            model=ModelConfig(path=Path(model_path) if model_path is not None else None),
+        )
+        unknown = sorted(set(sections) - set(_SECTION_TYPES))
+        if unknown:
+            raise ConfigError(f"unknown config section(s) {', '.join(unknown)}")
+        return replace(cfg, **sections)
+
+
+# -- parsing ------------------------------------------------------------------------------------------------
+
+_SECTION_TYPES: dict[str, type] = {
+    "source": SourceConfig,
+    "model": ModelConfig,
+    "zmq": ZmqConfig,
+    "osc": OscConfig,
+    "fap": FapFileConfig,
+    "control": ControlConfig,
+    "record": RecordConfig,
+    "pipeline": PipelineConfig,
+}
+
+_PATH_KEYS = {("source", "layout"), ("model", "path"), ("fap", "path"), ("record", "path")}
+
+
+def _check_keys(where: str, table: Mapping[str, Any], allowed: list[str]) -> None:
+    unknown = [k for k in table if k not in allowed]
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown key(s) {', '.join(repr(k) for k in unknown)} (allowed: {', '.join(allowed)})"
+        )
+
+
+def _convert(where: str, key: str, value: Any, default: Any, base: Path, section: str) -> Any:
+    name = f"{where}.{key}"
+    if (section, key) in _PATH_KEYS:
+        if not isinstance(value, str) or not value:
+            raise ConfigError(f"{name} must be a non-empty path string, got {value!r}")
+        p = Path(value).expanduser()
+        return p if p.is_absolute() else (base / p)
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name} must be true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name} must be an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name} must be a number, got {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{name} must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{name}: unsupported value {value!r}")  # pragma: no cover
+
+
+def _section(name: str, where: str, table: Any, base: Path) -> Any:
+    cls = _SECTION_TYPES[name]
+    if not isinstance(table, dict):
+        raise ConfigError(f"[{where}] must be a table, got {table!r}")
+    defaults = cls()
+    allowed = [f.name for f in dataclasses.fields(cls)]
+    _check_keys(f"[{where}]", table, allowed)
+    values = {k: _convert(where, k, v, getattr(defaults, k), base, name) for k, v in table.items()}
+    # a publish/record section that is present is enabled unless it says otherwise
+    if "enabled" in allowed and "enabled" not in table:
+        values["enabled"] = True
+    return cls(**values)
+
+
+def parse_config(data: Mapping[str, Any], base: Path, path: Path | None = None) -> Config:
+    """Build a :class:`Config` from a parsed TOML mapping; relative paths resolve against ``base``."""
+    _check_keys("config", data, ["source", "model", "publish", "control", "record", "pipeline"])
+    sections: dict[str, Any] = {}
+    for name in ("source", "model", "control", "record", "pipeline"):
+        if name in data:
+            sections[name] = _section(name, name, data[name], base)
+    publish = data.get("publish", {})
+    if not isinstance(publish, dict):
+        raise ConfigError(f"[publish] must hold tables, got {publish!r}")
+    _check_keys("[publish]", publish, ["zmq", "osc", "fap"])
+    for name in ("zmq", "osc", "fap"):
+        if name in publish:
+            sections[name] = _section(name, f"publish.{name}", publish[name], base)
+    cfg = Config(path=path, **sections)
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: Config) -> None:
+    """Check values beyond their types; ``ConfigError`` for the first problem."""
+    if cfg.pipeline.overload not in OVERLOAD_POLICIES:
+        raise ConfigError(
+            f"pipeline.overload must be one of {', '.join(OVERLOAD_POLICIES)}, got {cfg.pipeline.overload!r}"
+        )
+    if cfg.pipeline.queue < 0:
+        raise ConfigError(f"pipeline.queue must be >= 0, got {cfg.pipeline.queue}")
+    if cfg.pipeline.hold_time < 0:
+        raise ConfigError(f"pipeline.hold_time must be >= 0, got {cfg.pipeline.hold_time}")
+    if cfg.osc.style not in OSC_STYLES:
+        raise ConfigError(f"publish.osc.style must be one of {', '.join(OSC_STYLES)}, got {cfg.osc.style!r}")
+    if not 0 <= cfg.osc.port <= 65535:
+        raise ConfigError(f"publish.osc.port must be 0..65535, got {cfg.osc.port}")
+    if cfg.zmq.hwm < 0 or cfg.zmq.sndbuf < 0:
+        raise ConfigError("publish.zmq.hwm and publish.zmq.sndbuf must be >= 0")
+    if cfg.fap.fps < 0:
+        raise ConfigError(f"publish.fap.fps must be >= 0, got {cfg.fap.fps}")
+    for what, endpoint, on in (("publish.zmq", cfg.zmq.endpoint, cfg.zmq.enabled),
+                               ("control", cfg.control.endpoint, cfg.control.enabled)):
+        if on and "://" not in endpoint:
+            raise ConfigError(f"{what}.endpoint must be a ZeroMQ endpoint like tcp://127.0.0.1:5570, got "
+                              f"{endpoint!r}")
+    if cfg.fap.enabled and cfg.fap.path is None:
+        raise ConfigError("[publish.fap] needs path = \"FILE.fap\"")
+    if cfg.record.enabled and cfg.record.path is None:
+        raise ConfigError("[record] needs path = \"FILE.vsj\" or a folder")
+
+
+def load_config(path: str | Path) -> Config:
+    """Read a daemon config file.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ConfigError: not TOML, unknown keys, bad values.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"no such config file: {p}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+    try:
+        return parse_config(data, p.resolve().parent, p)
+    except ConfigError as exc:
+        raise ConfigError(f"{p}: {exc}") from None

@@ -1,0 +1,343 @@
+"""The raw capture journal (``.vsj``): every frame a driver delivered, appended as it arrives.
+
+The journal is written by the daemon's capture thread and is built to survive a crash: records are fixed
+size and appended with plain ``write`` calls at least every ``flush_interval`` (0.1 s), so after a
+``kill -9`` at most that much is lost (plus a partly written last record, which the reader ignores).
+
+File layout (all little-endian)::
+
+    file   = MAGIC block*
+    MAGIC  = b"VSJRNL01"                                 8 bytes
+    block  = header | frame
+    header = b"VSJH" u32 json_len  json_utf8  pad         padded to a multiple of 8 bytes
+             json: {"version": 1, "labels": [...], "units": "mm", "rate": 120.0 | null,
+                    "source": "vicon://...", "started": unix_time}
+    frame  = b"VSJF" u32 flags  i64 seq  f64 t_source  f64 t_recv           32 bytes
+             f64 positions[n_markers * 3]   u8 valid[n_markers]   pad     padded to a multiple of 8
+             flags bit 0: t_source present (else the field is NaN)
+
+``n_markers`` is the length of the most recent header's labels; a header is written at the start and
+whenever the source's label set changes. Reading: :func:`read_journal` gives a :class:`Recording` (the union
+of every header's labels, NaN where a marker was not in the frame's set), :func:`iter_journal` the raw
+blocks with their receive times.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import struct
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..frame import MarkerFrame
+from . import Recording, RecordingError
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"VSJRNL01"
+HEADER_TAG = b"VSJH"
+FRAME_TAG = b"VSJF"
+VERSION = 1
+HEADER_PREFIX = struct.Struct("<4sI")
+FRAME_PREFIX = struct.Struct("<4sIqdd")
+FLAG_T_SOURCE = 1
+
+
+def _pad8(n: int) -> int:
+    return (-n) % 8
+
+
+def frame_record_size(n_markers: int) -> int:
+    """Bytes of one frame record for ``n_markers`` markers."""
+    n = FRAME_PREFIX.size + 24 * n_markers + n_markers
+    return n + _pad8(n)
+
+
+def header_block(labels: tuple[str, ...], units: str, rate: float | None, source: str) -> bytes:
+    """The bytes of one header block."""
+    meta = {
+        "version": VERSION,
+        "labels": list(labels),
+        "units": units,
+        "rate": rate,
+        "source": source,
+        "started": time.time(),
+    }
+    body = json.dumps(meta, separators=(",", ":")).encode("utf-8")
+    head = HEADER_PREFIX.pack(HEADER_TAG, len(body)) + body
+    return head + b"\0" * _pad8(len(head))
+
+
+class JournalWriter:
+    """Append-only writer for one ``.vsj`` file.
+
+    Thread safety: one thread appends and flushes (the daemon's capture thread); ``close`` from the same
+    thread, or after that thread has ended.
+
+    Args:
+        path: the file; created, or appended to (after a check of its magic) when it exists.
+        units: the units of the positions (the layout's units).
+        rate: the source's frame rate when known (None: the reader estimates it).
+        source: the source URL, kept for reference.
+        flush_interval: seconds a frame may wait in memory before it is written to the OS.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        units: str = "mm",
+        rate: float | None = None,
+        source: str = "",
+        flush_interval: float = 0.1,
+    ) -> None:
+        self.path = Path(path)
+        self.units = units
+        self.rate = rate
+        self.source = source
+        self.flush_interval = flush_interval
+        self.frames = 0
+        self.bytes_written = 0
+        self._labels: tuple[str, ...] | None = None
+        self._buf = bytearray()
+        self._first_pending = 0.0  # monotonic time of the oldest unwritten frame
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        try:
+            size = os.fstat(fd).st_size
+            if size == 0:
+                os.write(fd, MAGIC)
+            else:
+                with open(self.path, "rb") as f:
+                    if f.read(len(MAGIC)) != MAGIC:
+                        raise RecordingError(f"{self.path} exists and is not a .vsj journal")
+        except BaseException:
+            os.close(fd)
+            raise
+        self._fd: int | None = fd
+
+    @property
+    def closed(self) -> bool:
+        return self._fd is None
+
+    def append(self, frame: MarkerFrame) -> None:
+        """Queue one frame for writing; writes to the OS when the oldest queued frame is due."""
+        buf = self._buf
+        now = time.monotonic()
+        if not buf:
+            self._first_pending = now
+        if frame.labels is not self._labels and frame.labels != self._labels:
+            buf += header_block(frame.labels, self.units, self.rate, self.source)
+            self._labels = frame.labels
+        t_source = frame.t_source
+        if t_source is None:
+            buf += FRAME_PREFIX.pack(FRAME_TAG, 0, frame.seq, np.nan, frame.t_recv)
+        else:
+            buf += FRAME_PREFIX.pack(FRAME_TAG, FLAG_T_SOURCE, frame.seq, t_source, frame.t_recv)
+        buf += np.ascontiguousarray(frame.positions, dtype="<f8").tobytes()
+        buf += np.ascontiguousarray(frame.valid, dtype=np.uint8).tobytes()
+        pad = _pad8(FRAME_PREFIX.size + 25 * len(frame.labels))
+        if pad:
+            buf += b"\0" * pad
+        self.frames += 1
+        if now - self._first_pending >= self.flush_interval:
+            self.flush()
+
+    def maybe_flush(self) -> None:
+        """Write queued frames if the oldest has waited ``flush_interval``; call this when idle too."""
+        if self._buf and time.monotonic() - self._first_pending >= self.flush_interval:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write every queued byte to the OS (not fsync: the OS keeps it through a process crash)."""
+        if self._fd is None or not self._buf:
+            return
+        with memoryview(self._buf) as view:
+            done = 0
+            while done < len(view):
+                done += os.write(self._fd, view[done:])
+        self.bytes_written += len(self._buf)
+        self._buf.clear()
+
+    def close(self) -> None:
+        """Flush, fsync and close. Safe to call twice."""
+        if self._fd is None:
+            return
+        try:
+            self.flush()
+            os.fsync(self._fd)
+        finally:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> JournalWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# -- reading ------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class JournalBlock:
+    """A run of frames under one header.
+
+    Attributes:
+        meta: the header's JSON (labels, units, rate, source, started).
+        seq: (n,) int64; t_source: (n,) float64 (NaN when absent); t_recv: (n,) float64;
+        positions: (n, n_markers, 3) float64; valid: (n, n_markers) bool.
+    """
+
+    meta: dict
+    seq: np.ndarray
+    t_source: np.ndarray
+    t_recv: np.ndarray
+    positions: np.ndarray
+    valid: np.ndarray
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return tuple(self.meta["labels"])
+
+
+def _frame_dtype(n: int) -> np.dtype:
+    """The structured dtype of one frame record for ``n`` markers (padding included in ``itemsize``)."""
+    spec: dict[str, Any] = {
+        "names": ["tag", "flags", "seq", "t_source", "t_recv", "positions", "valid"],
+        "formats": ["S4", "<u4", "<i8", "<f8", "<f8", ("<f8", (n, 3)), ("u1", (n,))],
+        "offsets": [0, 4, 8, 16, 24, 32, 32 + 24 * n],
+        "itemsize": frame_record_size(n),
+    }
+    return np.dtype(spec)  # type: ignore[call-overload]
+
+
+def iter_journal(path: str | Path, warnings: list[str] | None = None) -> Iterator[JournalBlock]:
+    """Yield the journal's blocks in file order. A truncated last record is ignored (and noted in
+    ``warnings``); anything else malformed is a ``RecordingError``."""
+    p = Path(path)
+    data = p.read_bytes()
+    if data[: len(MAGIC)] != MAGIC:
+        raise RecordingError(f"{p}: not a .vsj journal (bad magic)")
+    pos = len(MAGIC)
+    end = len(data)
+    while pos < end:
+        tag = data[pos : pos + 4]
+        if tag == HEADER_TAG:
+            if pos + HEADER_PREFIX.size > end:
+                _truncated(p, warnings, end - pos)
+                return
+            _, length = HEADER_PREFIX.unpack_from(data, pos)
+            body_end = pos + HEADER_PREFIX.size + length
+            if body_end > end:
+                _truncated(p, warnings, end - pos)
+                return
+            try:
+                meta = json.loads(data[pos + HEADER_PREFIX.size : body_end].decode("utf-8"))
+                labels = tuple(str(x) for x in meta["labels"])
+            except (ValueError, KeyError, TypeError) as exc:
+                raise RecordingError(f"{p}: bad header block at byte {pos} ({exc})") from None
+            pos = body_end + _pad8(HEADER_PREFIX.size + length)
+            size = frame_record_size(len(labels))
+            # the frames of this block run until the next header tag (or the end)
+            count = 0
+            while pos + (count + 1) * size <= end and data.startswith(FRAME_TAG, pos + count * size):
+                count += 1
+            records = np.frombuffer(data, dtype=_frame_dtype(len(labels)), count=count, offset=pos)
+            pos += count * size
+            t_source = records["t_source"].copy()
+            t_source[(records["flags"] & FLAG_T_SOURCE) == 0] = np.nan
+            yield JournalBlock(
+                meta,
+                records["seq"].astype(np.int64),
+                t_source,
+                records["t_recv"].copy(),
+                records["positions"].astype(np.float64),
+                records["valid"].astype(bool),
+            )
+            if pos < end and data[pos : pos + 4] != HEADER_TAG:
+                if end - pos < size and data[pos : pos + 4] in (FRAME_TAG, FRAME_TAG[: end - pos]):
+                    _truncated(p, warnings, end - pos)
+                    return
+                raise RecordingError(f"{p}: corrupt record at byte {pos}")
+        elif end - pos < 4 and HEADER_TAG.startswith(tag):
+            _truncated(p, warnings, end - pos)
+            return
+        else:
+            raise RecordingError(f"{p}: expected a header block at byte {pos}")
+
+
+def _truncated(p: Path, warnings: list[str] | None, nbytes: int) -> None:
+    msg = f"{p.name}: truncated last record ({nbytes} bytes) ignored"
+    log.info("%s", msg)
+    if warnings is not None:
+        warnings.append(msg)
+
+
+def read_journal(path: str | Path) -> Recording:
+    """Read a ``.vsj`` journal as a :class:`Recording`.
+
+    Labels are the union of every header's labels in order of first appearance; a frame holds NaN for
+    markers outside its own label set and for markers it marked invalid. ``frame_numbers`` are the
+    source's frame numbers, ``times`` the device timestamps from the first frame when every frame has one,
+    else the receive times. ``rate`` is the header's, else the median frame interval's inverse.
+    """
+    p = Path(path)
+    warnings: list[str] = []
+    blocks = list(iter_journal(p, warnings))
+    labels: list[str] = []
+    seen: set[str] = set()
+    for b in blocks:
+        for label in b.labels:
+            if label not in seen:
+                seen.add(label)
+                labels.append(label)
+    n = sum(len(b.seq) for b in blocks)
+    if not blocks or n == 0:
+        raise RecordingError(f"{p}: the journal holds no frames")
+    where = {label: i for i, label in enumerate(labels)}
+    positions = np.full((n, len(labels), 3), np.nan)
+    seq = np.empty(n, np.int64)
+    t_source = np.empty(n)
+    t_recv = np.empty(n)
+    i = 0
+    for b in blocks:
+        k = len(b.seq)
+        if not k:
+            continue
+        cols = np.array([where[label] for label in b.labels], dtype=np.intp)
+        pos = np.where(b.valid[:, :, None], b.positions, np.nan)
+        positions[i : i + k, cols, :] = pos
+        seq[i : i + k] = b.seq
+        t_source[i : i + k] = b.t_source
+        t_recv[i : i + k] = b.t_recv
+        i += k
+    units_set = {b.meta.get("units", "mm") for b in blocks}
+    if len(units_set) > 1:
+        raise RecordingError(f"{p}: blocks in different units ({', '.join(sorted(units_set))})")
+    units = units_set.pop()
+    times = t_source - t_source[0] if np.isfinite(t_source).all() else t_recv - t_recv[0]
+    rate = next((float(b.meta["rate"]) for b in blocks if b.meta.get("rate")), 0.0)
+    if not rate > 0:
+        dt = np.diff(times)
+        dt = dt[dt > 0]
+        rate = float(1.0 / np.median(dt)) if len(dt) else 1.0
+        warnings.append(f"{p.name}: no frame rate in the journal; estimated {rate:.3f} Hz")
+    return Recording(
+        labels=tuple(labels),
+        positions=positions,
+        rate=rate,
+        units=units,
+        frame_numbers=seq,
+        times=times,
+        name=p.stem,
+        warnings=tuple(warnings),
+    )
