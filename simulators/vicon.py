@@ -1,0 +1,469 @@
+"""A Vicon DataStream (CGStream) server that replays a recording, for the ``vicon`` driver and the real SDK.
+
+It follows the rules a server must keep for the SDK 1.11 client (``docs/protocol-vicon.md``):
+
+- ObjectEnums is the first packet of every connection; every frame packet carries FrameInfo, Timecode,
+  LatencyInfo, LabeledRecons, UnlabeledRecons (empty) and Contents.
+- Statics (StreamInfo from the recording rate, ApplicationInfo if ``axis_up`` is given, one SubjectInfo
+  per subject) ride in the first frame packet of each connection and again every ``statics_every``
+  seconds; other packets are dynamic-only, so the client keeps its statics. With ``object_quality=True``
+  every frame also carries ObjectQuality (a static) with ``Contents.EnumsUnchanged`` naming the others.
+- LabeledRecons match SubjectInfo; a marker with any NaN coordinate is simply absent (occluded).
+- Requests: RequestFrame{1} starts ServerPush, RequestFrame{0} (ClientPull) is answered with the latest
+  frame, RequestNextFrame (ClientPullPreFetch) with the next frame this client has not had. Ping is echoed.
+  Everything is sent whatever the client's ObjectEnums asked for.
+
+Subjects: if every recording label has the form ``"Subject:Marker"`` the markers are grouped into those
+subjects (the driver's multi-subject labels round-trip); otherwise one subject named ``subject`` (default:
+the recording's ``name``, else ``"Subject"``) holds every marker with the recording's labels, marker ids
+1..N in label order. Positions are the recording converted to millimetres.
+
+Threads: one accepting, one replaying (encodes each frame once), and two per client (the reader parses
+requests, the writer sends; both use the client's socket, which ``stop`` shuts down to wake them).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+
+import numpy as np
+
+from ..drivers import vicon_codec as vc
+from ..drivers.recordings import Recording
+from .replay import Disconnect, Replay, ReplayOptions
+
+log = logging.getLogger(__name__)
+
+SERVER_ENUMS = frozenset({1, 2, 5, 6, 7, 23, 26, 29, 37, 39, 40, 42, 100004})
+RING = 512  # frames kept for a ServerPush client that fell behind
+MARKER_RADIUS_MM = 7.0  # reported for every labelled marker (a 14 mm marker)
+FrameSource = Callable[[threading.Event], Iterable[Any]]
+
+
+def split_subjects(labels: tuple[str, ...], default: str) -> list[tuple[str, list[int], list[str]]]:
+    """``[(subject, recording columns, marker names)]``.
+
+    "Subject:Marker" labels (every label) are grouped by subject; otherwise one subject holds them all.
+    """
+    if labels and all(":" in label for label in labels):
+        groups: dict[str, tuple[list[int], list[str]]] = {}
+        for i, label in enumerate(labels):
+            subject, marker = label.split(":", 1)
+            cols, names = groups.setdefault(subject, ([], []))
+            cols.append(i)
+            names.append(marker)
+        return [(s, cols, names) for s, (cols, names) in groups.items()]
+    return [(default, list(range(len(labels))), list(labels))]
+
+
+def timecode_for(seq: int, rate: float) -> vc.Timecode:
+    """A timecode for frame ``seq`` at ``rate``: PAL/NTSC/Film when the rate is a multiple, else none."""
+    standard, base, per, sub = vc.TC_NONE, 30, 1, 0
+    total = int(seq * base / rate)
+    for std, fps in ((vc.TC_PAL, 25), (vc.TC_NTSC, 30), (vc.TC_FILM, 24)):
+        ratio = rate / fps
+        if ratio >= 1 and abs(ratio - round(ratio)) < 1e-9:
+            standard, base, per = std, fps, int(round(ratio))
+            total, sub = divmod(seq, per)
+            break
+    secs, frames = divmod(total, base)
+    return vc.Timecode((secs // 3600) % 24, (secs // 60) % 60, secs % 60, frames, sub, per, standard)
+
+
+class _Frame:
+    """One published frame: its dynamic objects encoded once, and the packet variants built on demand."""
+
+    __slots__ = ("index", "seq", "objects", "_packets")
+
+    def __init__(self, index: int, seq: int, objects: list[tuple[int, bytes]]) -> None:
+        self.index = index
+        self.seq = seq
+        self.objects = objects
+        self._packets: dict[bool, bytes] = {}
+
+    def packet(self, sim: ViconSimulator, with_statics: bool) -> bytes:
+        pkt = self._packets.get(with_statics)
+        if pkt is None:
+            pkt = self._packets[with_statics] = sim._packet(self.objects, with_statics)
+        return pkt
+
+
+class _Client:
+    def __init__(self, sock: socket.socket, addr: tuple[str, int]) -> None:
+        self.sock = sock
+        self.addr = addr
+        self.alive = True
+        self.mode = "pull"
+        self.pulls = 0
+        self.want_next = False
+        self.last_index = -1
+        self.statics_at = -1e18
+        self.pings: list[int] = []
+        self.wanted: frozenset[int] | None = None
+        self.threads: list[threading.Thread] = []
+
+    def shutdown(self) -> None:
+        self.alive = False
+        with contextlib.suppress(OSError):
+            self.sock.shutdown(socket.SHUT_RDWR)
+
+
+class ViconSimulator:
+    """Serve ``recording`` over CGStream; see the module docstring.
+
+    Args:
+        recording: the take (any units; served in mm).
+        host, port: where to listen (port 0: the OS picks; ``port`` holds it after ``start``).
+        options: replay pacing, loop and faults (:class:`ReplayOptions`).
+        subject: subject name for a recording without "Subject:Marker" labels.
+        source: ``source(stop_event)`` yielding frames (objects with ``seq``, ``t_source``, ``positions``
+            or ``(seq, t_source, positions)`` tuples, plus :class:`Disconnect`) instead of the Replay.
+        axis_up: ``"z"`` or ``"y"`` to send ApplicationInfo, None to leave it out (the client assumes Z-up).
+        object_quality: also send ObjectQuality each frame (Contents declares the other statics unchanged).
+        statics_every: seconds between re-sends of the statics to a client.
+    """
+
+    def __init__(
+        self,
+        recording: Recording,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        options: ReplayOptions | None = None,
+        subject: str | None = None,
+        source: FrameSource | None = None,
+        axis_up: str | None = None,
+        object_quality: bool = False,
+        statics_every: float = 1.0,
+    ) -> None:
+        if axis_up not in (None, "y", "z"):
+            raise ValueError(f"axis_up must be 'y', 'z' or None, got {axis_up!r}")
+        self.recording = recording.converted("mm")
+        self.host = host
+        self.port = port
+        self.options = options if options is not None else ReplayOptions()
+        self._source = source
+        self.object_quality = object_quality
+        self.statics_every = statics_every
+        groups = split_subjects(self.recording.labels, subject or self.recording.name or "Subject")
+        if subject is not None and len(groups) > 1:
+            raise ValueError("subject= cannot be used with a recording whose labels are 'Subject:Marker'")
+        self.subjects = tuple(g[0] for g in groups)
+        n = self.recording.n_markers
+        self._sid = np.zeros(n, np.uint32)
+        self._mid = np.zeros(n, np.uint32)
+        period = vc.frame_period(self.rate)
+        statics: list[tuple[int, bytes]] = [(vc.STREAM_INFO, vc.encode_stream_info(period))]
+        if axis_up is not None:
+            statics.append((vc.APPLICATION_INFO, vc.encode_application_info(axis_up == "y")))
+        for k, (name, cols, markers) in enumerate(groups, start=1):
+            ids = list(range(1, len(cols) + 1))
+            self._sid[cols] = k
+            self._mid[cols] = ids
+            info = vc.SubjectInfo(k, name, tuple(zip(ids, markers, strict=True)),
+                                  (vc.Segment(0, 1, name),), tuple((i, 1) for i in ids))  # fmt: skip
+            statics.append((vc.SUBJECT_INFO, vc.encode_subject_info(info)))
+        self._statics = statics
+        self._quality = [(vc.OBJECT_QUALITY, vc.encode_object_quality(k, 1.0))
+                         for k in range(1, len(groups) + 1)]
+        self._stop = threading.Event()
+        self.finished = threading.Event()
+        self._cond = threading.Condition()
+        self._frame: _Frame | None = None
+        self._ring: deque[_Frame] = deque(maxlen=RING)  # recent frames, for lossless ServerPush
+        self._clients: list[_Client] = []
+        self._threads: list[threading.Thread] = []
+        self._listener: socket.socket | None = None
+        # counters
+        self.clients_served = 0
+        self.frames_published = 0
+        self.packets_sent = 0
+        self.pings_echoed = 0
+        self.requests = 0
+        self.bad_packets = 0
+        self.disconnects = 0
+        self.frames_skipped = 0  # ServerPush frames a slow client missed (fell out of the ring)
+
+    @property
+    def rate(self) -> float:
+        return float(self.recording.rate)
+
+    @property
+    def clients(self) -> int:
+        with self._cond:
+            return sum(1 for c in self._clients if c.alive)
+
+    # -- lifecycle ---------------------------------------------------------------------------------------
+    def start(self) -> int:
+        """Bind, listen and serve in background threads; return the bound port."""
+        if self._listener is not None:
+            return self.port
+        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            listener.bind((self.host, self.port))
+            listener.listen(8)
+        except OSError as exc:
+            listener.close()
+            raise OSError(f"vicon simulator cannot listen on {self.host}:{self.port}: {exc}") from None
+        listener.settimeout(0.1)
+        self._listener = listener
+        self.port = int(listener.getsockname()[1])
+        for target, name in ((self._accept_loop, "accept"), (self._replay_loop, "replay")):
+            t = threading.Thread(target=target, name=f"vicon-sim-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        log.info("vicon simulator on %s:%d: subjects %s, %g Hz", self.host, self.port,
+                 ", ".join(self.subjects), self.rate)  # fmt: skip
+        return self.port
+
+    def stop(self) -> None:
+        """Stop serving: close the listener and every connection, join the threads."""
+        self._stop.set()
+        with self._cond:
+            clients = list(self._clients)
+            self._cond.notify_all()
+        for c in clients:
+            c.shutdown()
+        for t in self._threads + [t for c in clients for t in c.threads]:
+            if t is not threading.current_thread():
+                t.join(timeout=5.0)
+        for c in clients:
+            c.sock.close()
+        if self._listener is not None:
+            self._listener.close()
+
+    def serve_forever(self) -> None:
+        """``start`` and block until ``stop`` (from another thread) or Ctrl-C."""
+        self.start()
+        try:
+            while not self._stop.wait(0.5):
+                pass
+        finally:
+            self.stop()
+
+    def __enter__(self) -> ViconSimulator:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- frames ------------------------------------------------------------------------------------------
+    def _items(self) -> Iterator[Any]:
+        if self._source is not None:
+            return iter(self._source(self._stop))
+        return Replay(self.recording, self.options).frames(self._stop)
+
+    def _replay_loop(self) -> None:
+        index = 0
+        try:
+            for item in self._items():
+                if self._stop.is_set():
+                    break
+                if isinstance(item, Disconnect):
+                    self._drop_clients()
+                    continue
+                if isinstance(item, tuple):
+                    seq, _t, positions = item
+                else:
+                    seq, positions = item.seq, item.positions
+                objects = self._encode_frame(int(seq), np.asarray(positions, np.float64))
+                frame = _Frame(index, int(seq), objects)
+                index += 1
+                with self._cond:
+                    self._frame = frame
+                    self._ring.append(frame)
+                    self.frames_published += 1
+                    self._cond.notify_all()
+        finally:
+            self.finished.set()
+
+    def _encode_frame(self, seq: int, positions: np.ndarray) -> list[tuple[int, bytes]]:
+        t0 = time.perf_counter()
+        ok = np.isfinite(positions).all(axis=1)
+        recs = vc.labeled_records(self._sid[ok], self._mid[ok], positions[ok], MARKER_RADIUS_MM)
+        objects = [
+            (vc.FRAME_INFO, vc.encode_u32(seq & 0xFFFFFFFF if seq & 0xFFFFFFFF != vc.NO_FRAME else 0)),
+            (vc.TIMECODE, vc.encode_timecode(timecode_for(seq, self.rate))),
+            (vc.LABELED_RECONS, vc.encode_labeled_recons(recs)),
+            (vc.UNLABELED_RECONS, vc.encode_unlabeled_recons(np.zeros(0, vc.UNLABELED_RECON))),
+        ]
+        objects.append((vc.LATENCY_INFO, vc.encode_latency_info([("Simulator", time.perf_counter() - t0)])))
+        return objects
+
+    def _packet(self, dynamic: list[tuple[int, bytes]], with_statics: bool) -> bytes:
+        objects = list(dynamic)
+        unchanged: set[int] = set()
+        if with_statics:
+            objects = self._statics + (self._quality if self.object_quality else []) + objects
+        elif self.object_quality:
+            objects = self._quality + objects
+            unchanged = {e for e, _ in self._statics}
+        table: dict[int, int] = {}
+        for e, _ in objects:
+            table[e] = table.get(e, 0) + 1
+        objects.append((vc.CONTENTS, vc.encode_contents(table, unchanged)))
+        return vc.encode_packet(objects)
+
+    # -- connections -------------------------------------------------------------------------------------
+    def _accept_loop(self) -> None:
+        listener = self._listener
+        assert listener is not None
+        while not self._stop.is_set():
+            try:
+                sock, addr = listener.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                break
+            sock.settimeout(None)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            client = _Client(sock, addr)
+            for target, name in ((self._client_reader, "rx"), (self._client_writer, "tx")):
+                t = threading.Thread(target=target, args=(client,), name=f"vicon-sim-{name}", daemon=True)
+                client.threads.append(t)
+            with self._cond:
+                self._clients = [c for c in self._clients if c.alive] + [client]
+                self.clients_served += 1
+            log.info("vicon simulator: client %s:%d connected", *addr)
+            for t in client.threads:
+                t.start()
+
+    def _drop_clients(self) -> None:
+        with self._cond:
+            clients = [c for c in self._clients if c.alive]
+            self.disconnects += 1
+        log.info("vicon simulator: injected disconnect of %d client(s)", len(clients))
+        for c in clients:
+            c.shutdown()
+
+    def _client_reader(self, client: _Client) -> None:
+        reader = vc.PacketReader(max_packet=1 << 20)
+        buf = bytearray(65536)
+        try:
+            while client.alive and not self._stop.is_set():
+                n = client.sock.recv_into(buf)
+                if not n:
+                    break
+                for body in reader.data_received(memoryview(buf)[:n]):
+                    self._request(client, body)
+        except vc.FramingError as exc:
+            with self._cond:
+                self.bad_packets += 1
+            log.warning("vicon simulator: client %s:%d lost framing (%s); closing", *client.addr, exc)
+        except OSError:
+            pass
+        finally:
+            client.shutdown()
+            with self._cond:
+                self._cond.notify_all()
+
+    def _request(self, client: _Client, body: bytes) -> None:
+        try:
+            objects = vc.split_objects(body)
+            parsed = [(e, self._parse_request(e, p)) for e, p in objects]
+        except vc.CodecError as exc:
+            with self._cond:
+                self.bad_packets += 1
+            log.warning("vicon simulator: bad request from %s:%d dropped (%s)", *client.addr, exc)
+            return
+        with self._cond:
+            for enum, value in parsed:
+                if enum == vc.REQUEST_FRAME:
+                    self.requests += 1
+                    if value:
+                        if client.mode != "push":  # start from the latest frame
+                            client.last_index = self._frame.index - 1 if self._frame else -1
+                        client.mode = "push"
+                    else:
+                        client.mode = "pull"
+                        client.pulls = min(client.pulls + 1, 8)
+                elif enum == vc.REQUEST_NEXT_FRAME:
+                    self.requests += 1
+                    client.mode = "prefetch"
+                    client.want_next = True
+                elif enum == vc.PING:
+                    client.pings.append(value)
+                elif enum == vc.OBJECT_ENUMS:
+                    client.wanted = value
+            self._cond.notify_all()
+
+    @staticmethod
+    def _parse_request(enum: int, payload: memoryview) -> Any:
+        if enum == vc.REQUEST_FRAME:
+            return vc.decode_request_frame(payload)
+        if enum == vc.REQUEST_NEXT_FRAME:
+            return vc.decode_u32(payload)
+        if enum == vc.PING:
+            return vc.decode_ping(payload)
+        if enum == vc.OBJECT_ENUMS:
+            return vc.decode_object_enums(payload)
+        return None  # KeepAlive, Filter, multicast and unknown objects: accepted, not acted on
+
+    def _client_writer(self, client: _Client) -> None:
+        try:
+            client.sock.sendall(vc.encode_packet([(vc.OBJECT_ENUMS, vc.encode_object_enums(SERVER_ENUMS))]))
+            while True:
+                with self._cond:
+                    self._cond.wait_for(lambda: self._stop.is_set() or not client.alive or self._due(client))
+                    if self._stop.is_set() or not client.alive:
+                        return
+                    pings, client.pings = client.pings, []
+                    frame = self._next_frame(client)
+                    send = frame is not None
+                    if frame is not None:
+                        client.last_index = frame.index
+                        if client.mode == "pull":
+                            client.pulls -= 1
+                        elif client.mode == "prefetch":
+                            client.want_next = False
+                if pings:
+                    client.sock.sendall(vc.encode_packet([(vc.PING, vc.encode_ping(p)) for p in pings]))
+                    with self._cond:
+                        self.pings_echoed += len(pings)
+                        self.packets_sent += 1
+                if send and frame is not None:
+                    now = time.monotonic()
+                    statics = now - client.statics_at >= self.statics_every
+                    if statics:
+                        client.statics_at = now
+                    client.sock.sendall(frame.packet(self, statics))
+                    with self._cond:
+                        self.packets_sent += 1
+        except OSError:
+            pass
+        finally:
+            client.shutdown()
+
+    def _next_frame(self, client: _Client) -> _Frame | None:
+        """The frame to send this client now, if any (call with the lock held)."""
+        frame = self._frame
+        if frame is None or not self._due_frame(client, frame):
+            return None
+        if client.mode != "push" or frame.index == client.last_index + 1 or not self._ring:
+            return frame
+        oldest = self._ring[0].index
+        if client.last_index + 1 < oldest:
+            self.frames_skipped += oldest - client.last_index - 1
+            return self._ring[0]
+        return self._ring[client.last_index + 1 - oldest]
+
+    def _due(self, client: _Client) -> bool:
+        frame = self._frame
+        return bool(client.pings) or (frame is not None and self._due_frame(client, frame))
+
+    @staticmethod
+    def _due_frame(client: _Client, frame: _Frame) -> bool:
+        if client.mode == "push":
+            return frame.index != client.last_index
+        if client.mode == "pull":
+            return client.pulls > 0
+        return client.want_next and frame.index != client.last_index
