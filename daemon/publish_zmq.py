@@ -1,0 +1,147 @@
+"""The ZeroMQ PUB publisher: topics ``fap`` and ``status``, each message = topic frame + msgpack map.
+
+The ``fap`` map (schema version 1, see docs/protocol-stream.md)::
+
+    {"v": 1, "seq": int, "t_source": float | None, "t_recv": float, "t_pub": float,
+     "fap": {fap_number: value, ...}, "pcs": [float, ...],
+     "quality": {"head": "ok" | "held" | "lost", "filled": [label, ...], "residual_mm": float}}
+
+The payload is serialised before the topic frame is sent, so an encoding error can never leave a
+half-sent multipart message. Sends use ``NOBLOCK``: a PUB socket drops a message for a subscriber whose
+queue (``SNDHWM``) is full without telling the sender (the subscriber sees the gap in ``seq``); any
+``zmq.Again`` is counted in ``dropped``.
+
+Thread safety: create, use and close a :class:`ZmqPublisher` in one thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import msgpack
+import zmq
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1
+TOPIC_FAP = b"fap"
+TOPIC_STATUS = b"status"
+
+
+class PublishError(OSError):
+    """A publisher that cannot start (e.g. its port is in use)."""
+
+
+def zmq_endpoint(endpoint: str) -> str:
+    """``tcp://host:0`` means "any free port" (ZeroMQ spells it ``tcp://host:*``)."""
+    if endpoint.startswith("tcp://") and endpoint.endswith(":0"):
+        return endpoint[:-2] + ":*"
+    return endpoint
+
+
+def bind(sock: zmq.Socket, endpoint: str, what: str) -> str:
+    """Bind ``sock``; one clear ``PublishError`` line when that fails. Returns the bound endpoint."""
+    try:
+        sock.bind(zmq_endpoint(endpoint))
+    except zmq.ZMQError as exc:
+        hint = " (is another visemespace running? pick another port in the config)" \
+            if exc.errno == zmq.EADDRINUSE else ""
+        raise PublishError(f"cannot bind the {what} socket to {endpoint}: {exc.strerror}{hint}") from None
+    last = sock.getsockopt(zmq.LAST_ENDPOINT)
+    return last.decode() if isinstance(last, bytes) else str(last)
+
+
+def fap_message(
+    seq: int,
+    t_source: float | None,
+    t_recv: float,
+    t_pub: float,
+    numbers: Sequence[int],
+    values: Sequence[int],
+    pcs: Sequence[float],
+    head: str,
+    filled: Sequence[str],
+    residual_mm: float,
+) -> dict[str, Any]:
+    """The ``fap`` topic's map (a pure function, so the envelope is tested without sockets)."""
+    return {
+        "v": SCHEMA_VERSION,
+        "seq": seq,
+        "t_source": t_source,
+        "t_recv": t_recv,
+        "t_pub": t_pub,
+        "fap": dict(zip(numbers, values, strict=True)),
+        "pcs": list(pcs),
+        "quality": {"head": head, "filled": list(filled), "residual_mm": residual_mm},
+    }
+
+
+class ZmqPublisher:
+    """A bound PUB socket that sends ``fap`` frames and ``status`` messages.
+
+    Args:
+        endpoint: where to bind (``tcp://127.0.0.1:0`` picks a free port; see ``endpoint`` after).
+        hwm: ZMQ_SNDHWM, messages queued per subscriber before PUB drops for it.
+        sndbuf: ZMQ_SNDBUF in bytes (0: the OS default).
+        context: the ZeroMQ context (default: the process's shared instance).
+    """
+
+    def __init__(self, endpoint: str, *, hwm: int = 1000, sndbuf: int = 0,
+                 context: zmq.Context | None = None) -> None:
+        ctx = context or zmq.Context.instance()
+        self._sock = ctx.socket(zmq.PUB)
+        self._sock.setsockopt(zmq.LINGER, 0)
+        self._sock.setsockopt(zmq.SNDHWM, hwm)
+        if sndbuf:
+            self._sock.setsockopt(zmq.SNDBUF, sndbuf)
+        try:
+            self.endpoint = bind(self._sock, endpoint, "publish")
+        except BaseException:
+            self._sock.close(0)
+            raise
+        self._packer = msgpack.Packer(use_bin_type=True)
+        self.sent = 0
+        self.dropped = 0
+        self.status_sent = 0
+        log.info("publishing on %s", self.endpoint)
+
+    def send_frame(
+        self,
+        seq: int,
+        t_source: float | None,
+        t_recv: float,
+        numbers: Sequence[int],
+        values: Sequence[int],
+        pcs: Sequence[float],
+        head: str,
+        filled: Sequence[str],
+        residual_mm: float,
+    ) -> float:
+        """Publish one frame; returns its ``t_pub``."""
+        t_pub = time.time()
+        payload = self._packer.pack(
+            fap_message(seq, t_source, t_recv, t_pub, numbers, values, pcs, head, filled, residual_mm)
+        )
+        if self._send(TOPIC_FAP, payload):
+            self.sent += 1
+        return t_pub
+
+    def send_status(self, status: Mapping[str, Any]) -> None:
+        """Publish a ``status`` message (any msgpack-able map)."""
+        if self._send(TOPIC_STATUS, self._packer.pack(dict(status))):
+            self.status_sent += 1
+
+    def _send(self, topic: bytes, payload: bytes) -> bool:
+        try:
+            self._sock.send(topic, zmq.SNDMORE | zmq.NOBLOCK)
+            self._sock.send(payload, zmq.NOBLOCK)
+        except zmq.Again:
+            self.dropped += 1
+            return False
+        return True
+
+    def close(self) -> None:
+        self._sock.close(0)
