@@ -1,0 +1,312 @@
+"""MPEG-4 FAPs from stabilised face markers: FAPUs, the FAP table, and the affine map e -> FAPs.
+
+After head stabilisation (MPEG-4 face axes: +x the face's own left, +y up, +z forward) a FAP is the
+displacement of its feature point from the neutral face along the FAP's positive direction, in FAP units:
+``FAP = round(1024 * sign * (p[axis] - neutral[axis]) / X0)`` with ``X0`` the neutral-face distance of
+the FAP's unit (MNS0, MW0, ES0, ENS0). Because the markers come from the viseme space,
+``p = mu + T^T e``, every FAP is affine in the viseme-space coordinates: ``fap = A e + b`` (:class:`FapMap`).
+
+A FAP is produced when its feature point is in the layout (inner-lip points fall back to the outer-lip
+marker, see :data:`INNER_FROM_OUTER`) and its FAPU is known (layout ``[fapu]`` override, else measured on the
+neutral face with the fallbacks of :func:`compute_fapu`). Facts from docs/method.md and
+shared/docs/mpeg4-fap.md.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+FAP_NAMES: dict[int, str] = {
+    1: "viseme", 2: "expression", 3: "open_jaw", 4: "lower_t_midlip", 5: "raise_b_midlip",
+    6: "stretch_l_cornerlip", 7: "stretch_r_cornerlip", 8: "lower_t_lip_lm", 9: "lower_t_lip_rm",
+    10: "raise_b_lip_lm", 11: "raise_b_lip_rm", 12: "raise_l_cornerlip", 13: "raise_r_cornerlip",
+    14: "thrust_jaw", 15: "shift_jaw", 16: "push_b_lip", 17: "push_t_lip", 18: "depress_chin",
+    19: "close_t_l_eyelid", 20: "close_t_r_eyelid", 21: "close_b_l_eyelid", 22: "close_b_r_eyelid",
+    23: "yaw_l_eyeball", 24: "yaw_r_eyeball", 25: "pitch_l_eyeball", 26: "pitch_r_eyeball",
+    27: "thrust_l_eyeball", 28: "thrust_r_eyeball", 29: "dilate_l_pupil", 30: "dilate_r_pupil",
+    31: "raise_l_i_eyebrow", 32: "raise_r_i_eyebrow", 33: "raise_l_m_eyebrow", 34: "raise_r_m_eyebrow",
+    35: "raise_l_o_eyebrow", 36: "raise_r_o_eyebrow", 37: "squeeze_l_eyebrow", 38: "squeeze_r_eyebrow",
+    39: "puff_l_cheek", 40: "puff_r_cheek", 41: "lift_l_cheek", 42: "lift_r_cheek",
+    43: "shift_tongue_tip", 44: "raise_tongue_tip", 45: "thrust_tongue_tip", 46: "raise_tongue",
+    47: "tongue_roll", 48: "head_pitch", 49: "head_yaw", 50: "head_roll", 51: "lower_t_midlip_o",
+    52: "raise_b_midlip_o", 53: "stretch_l_cornerlip_o", 54: "stretch_r_cornerlip_o",
+    55: "lower_t_lip_lm_o", 56: "lower_t_lip_rm_o", 57: "raise_b_lip_lm_o", 58: "raise_b_lip_rm_o",
+    59: "raise_l_cornerlip_o", 60: "raise_r_cornerlip_o", 61: "stretch_l_nose", 62: "stretch_r_nose",
+    63: "raise_nose", 64: "bend_nose", 65: "raise_l_ear", 66: "raise_r_ear", 67: "pull_l_ear",
+    68: "pull_r_ear",
+}  # fmt: skip
+
+# positive directions in MPEG-4 face axes: (axis index, sign)
+DIRECTIONS: dict[str, tuple[int, float]] = {
+    "left": (0, 1.0), "right": (0, -1.0), "up": (1, 1.0), "down": (1, -1.0),
+    "forward": (2, 1.0), "back": (2, -1.0),
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class FapDef:
+    """One displacement FAP: number, feature point, positive direction and unit."""
+
+    number: int
+    point: str
+    direction: str
+    fapu: str
+
+    @property
+    def name(self) -> str:
+        return FAP_NAMES[self.number]
+
+
+#: FAPs the project computes (lip, jaw, chin, cheek), per shared/docs/mpeg4-fap.md
+FAP_TABLE: tuple[FapDef, ...] = (
+    FapDef(3, "2.1", "down", "MNS0"), FapDef(4, "2.2", "down", "MNS0"), FapDef(5, "2.3", "up", "MNS0"),
+    FapDef(6, "2.4", "left", "MW0"), FapDef(7, "2.5", "right", "MW0"), FapDef(8, "2.6", "down", "MNS0"),
+    FapDef(9, "2.7", "down", "MNS0"), FapDef(10, "2.8", "up", "MNS0"), FapDef(11, "2.9", "up", "MNS0"),
+    FapDef(12, "2.4", "up", "MNS0"), FapDef(13, "2.5", "up", "MNS0"), FapDef(14, "2.1", "forward", "MNS0"),
+    FapDef(15, "2.1", "right", "MW0"), FapDef(16, "2.3", "forward", "MNS0"),
+    FapDef(17, "2.2", "forward", "MNS0"), FapDef(18, "2.10", "up", "MNS0"),
+    FapDef(39, "5.1", "left", "ES0"), FapDef(40, "5.2", "right", "ES0"), FapDef(41, "5.3", "up", "ENS0"),
+    FapDef(42, "5.4", "up", "ENS0"),
+    FapDef(51, "8.1", "down", "MNS0"), FapDef(52, "8.2", "up", "MNS0"), FapDef(53, "8.3", "left", "MW0"),
+    FapDef(54, "8.4", "right", "MW0"), FapDef(55, "8.5", "down", "MNS0"), FapDef(56, "8.6", "down", "MNS0"),
+    FapDef(57, "8.7", "up", "MNS0"), FapDef(58, "8.8", "up", "MNS0"), FapDef(59, "8.3", "up", "MNS0"),
+    FapDef(60, "8.4", "up", "MNS0"),
+)  # fmt: skip
+
+#: inner-lip point -> outer-lip point whose marker stands in for it when the layout has no inner-lip marker
+INNER_FROM_OUTER: dict[str, str] = {
+    "2.2": "8.1", "2.3": "8.2", "2.4": "8.3", "2.5": "8.4",
+    "2.6": "8.5", "2.7": "8.6", "2.8": "8.7", "2.9": "8.8",
+}  # fmt: skip
+
+FAPU_NAMES = ("ES0", "IRISD0", "ENS0", "MNS0", "MW0")
+
+
+class FapError(ValueError):
+    """FAPs that cannot be produced from the layout and neutral face."""
+
+
+@dataclass(frozen=True, eq=False)
+class FapMap:
+    """FAPs as an affine map of the viseme-space coordinates: ``fap = A e + b``.
+
+    Attributes:
+        numbers: FAP numbers produced, ascending.
+        A: (n_fap, K) float64.
+        b: (n_fap,) float64.
+    """
+
+    numbers: tuple[int, ...]
+    A: np.ndarray
+    b: np.ndarray
+
+    def __post_init__(self) -> None:
+        a = np.ascontiguousarray(self.A, dtype=np.float64)
+        b = np.ascontiguousarray(self.b, dtype=np.float64)
+        nums = tuple(int(n) for n in self.numbers)
+        if a.ndim != 2 or a.shape[0] != len(nums) or b.shape != (len(nums),):
+            raise FapError(f"inconsistent FAP map: {len(nums)} numbers, A {a.shape}, b {b.shape}")
+        if list(nums) != sorted(set(nums)):
+            raise FapError(f"FAP numbers must be unique and ascending, got {nums}")
+        object.__setattr__(self, "numbers", nums)
+        object.__setattr__(self, "A", a)
+        object.__setattr__(self, "b", b)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(FAP_NAMES[n] for n in self.numbers)
+
+    def values(self, e: np.ndarray) -> np.ndarray:
+        """Unrounded FAPs: (..., K) -> (..., n_fap) float64."""
+        return np.asarray(e, dtype=np.float64) @ self.A.T + self.b
+
+    def __call__(self, e: np.ndarray) -> np.ndarray:
+        """FAPs rounded to integers: (..., K) -> (..., n_fap) int32."""
+        return np.rint(self.values(e)).astype(np.int32)
+
+
+def _resolve_point(fp: str, points: Mapping[str, int]) -> tuple[int | None, str | None]:
+    """Face-marker index standing for feature point ``fp`` and the point it really is (fallback aware)."""
+    if fp in points:
+        return points[fp], fp
+    alt = INNER_FROM_OUTER.get(fp)
+    if alt is not None and alt in points:
+        return points[alt], alt
+    return None, None
+
+
+def compute_fapu(
+    neutral: np.ndarray, points: Mapping[str, int], overrides: Mapping[str, float] | None = None
+) -> tuple[dict[str, float], dict[str, str]]:
+    """FAPU distances X0 (layout units) measured on the stabilised neutral face.
+
+    Rules (first that works, per unit):
+      MNS0 = nose(9.15 | 9.3 | mid 9.1-9.2).y - upper lip(2.2 | 8.1).y
+      MW0  = (8.3 | 2.4).x - (8.4 | 2.5).x
+      ES0  = eye_l.x - eye_r.x, eye = 3.5/3.6 | mid(3.1, 3.3)/mid(3.2, 3.4) | mid(3.7, 3.11)/mid(3.8, 3.12)
+      ENS0 = mid(eye_l, eye_r).y - nose.y (standard: 3.5.y - 9.15.y)
+      IRISD0 = 3.1.y - 3.3.y | 3.2.y - 3.4.y
+    ``overrides`` (layout ``[fapu]``) win. A distance that is not positive is not a unit.
+
+    Args:
+        neutral: (n_face, 3) stabilised neutral face, MPEG-4 axes.
+        points: feature point -> face-marker index.
+    Returns:
+        (fapu, why): units found; and for each unit not found, the reason naming the missing points.
+    """
+    nb = np.asarray(neutral, dtype=np.float64)
+
+    def p(fp: str) -> np.ndarray | None:
+        return nb[points[fp]] if fp in points else None
+
+    def first(*cands: str) -> np.ndarray | None:
+        for c in cands:
+            v = p(c)
+            if v is not None:
+                return v
+        return None
+
+    def mid(a: str, b: str) -> np.ndarray | None:
+        va, vb = p(a), p(b)
+        return None if va is None or vb is None else (va + vb) / 2
+
+    def nose() -> np.ndarray | None:
+        return first("9.15", "9.3") if ("9.15" in points or "9.3" in points) else mid("9.1", "9.2")
+
+    def eye(side: str) -> np.ndarray | None:
+        centre, up, low, outer, inner = (
+            ("3.5", "3.1", "3.3", "3.7", "3.11") if side == "l" else ("3.6", "3.2", "3.4", "3.8", "3.12")
+        )
+        v = p(centre)
+        if v is None:
+            v = mid(up, low)
+        if v is None:
+            v = mid(outer, inner)
+        return v
+
+    found: dict[str, float] = {}
+    why: dict[str, str] = {}
+    nose_p, lip_p = nose(), first("2.2", "8.1")
+    if nose_p is not None and lip_p is not None:
+        found["MNS0"] = float(nose_p[1] - lip_p[1])
+    else:
+        why["MNS0"] = "needs a nose point (9.15, 9.3 or 9.1+9.2) and an upper lip point (2.2 or 8.1)"
+    cl, cr = first("8.3", "2.4"), first("8.4", "2.5")
+    if cl is not None and cr is not None:
+        found["MW0"] = float(cl[0] - cr[0])
+    else:
+        why["MW0"] = "needs both mouth corners (8.3 and 8.4, or 2.4 and 2.5)"
+    el, er = eye("l"), eye("r")
+    if el is not None and er is not None:
+        found["ES0"] = float(el[0] - er[0])
+        if nose_p is not None:
+            found["ENS0"] = float((el[1] + er[1]) / 2 - nose_p[1])
+        else:
+            why["ENS0"] = "needs a nose point (9.15, 9.3 or 9.1+9.2)"
+    else:
+        why["ES0"] = (
+            "needs both eye centres (3.5 and 3.6, or eyelids 3.1-3.4, or eye corners 3.7/3.11, 3.8/3.12)"
+        )
+        why["ENS0"] = "needs both eye centres and a nose point"
+    lid = None
+    if "3.1" in points and "3.3" in points:
+        lid = nb[points["3.1"]][1] - nb[points["3.3"]][1]
+    elif "3.2" in points and "3.4" in points:
+        lid = nb[points["3.2"]][1] - nb[points["3.4"]][1]
+    if lid is not None:
+        found["IRISD0"] = float(lid)
+    else:
+        why["IRISD0"] = "needs upper and lower eyelid points (3.1 and 3.3, or 3.2 and 3.4)"
+    for name in list(found):
+        if not found[name] > 0:
+            why[name] = f"measures {found[name]:.4g} on the neutral face (must be positive: check the axes)"
+            del found[name]
+    for name, value in (overrides or {}).items():
+        if name not in FAPU_NAMES:
+            raise FapError(f"unknown FAPU {name!r} (expected one of {', '.join(FAPU_NAMES)})")
+        if not float(value) > 0:
+            raise FapError(f"FAPU {name} must be positive, got {value}")
+        found[name] = float(value)
+        why.pop(name, None)
+    return found, why
+
+
+def plan_faps(
+    points: Mapping[str, int], fapu: Mapping[str, float]
+) -> tuple[list[tuple[FapDef, int]], dict[int, str]]:
+    """Which FAPs can be produced: ([(definition, face-marker index)], {number: why not})."""
+    produced: list[tuple[FapDef, int]] = []
+    skipped: dict[int, str] = {}
+    for fd in FAP_TABLE:
+        idx, _ = _resolve_point(fd.point, points)
+        if idx is None:
+            alt = INNER_FROM_OUTER.get(fd.point)
+            skipped[fd.number] = f"no marker at {fd.point}" + (f" or {alt}" if alt else "")
+        elif fd.fapu not in fapu:
+            skipped[fd.number] = f"unit {fd.fapu} unknown"
+        else:
+            produced.append((fd, idx))
+    return produced, skipped
+
+
+def build_fap_map(
+    space_mean: np.ndarray,
+    components: np.ndarray,
+    neutral: np.ndarray,
+    points: Mapping[str, int],
+    fapu: Mapping[str, float],
+) -> tuple[FapMap, dict[int, str]]:
+    """The affine map e -> FAPs for the FAPs the points and units allow.
+
+    Args:
+        space_mean: (D,) viseme-space mean.
+        components: (K, D).
+        neutral: (n_face, 3) stabilised neutral face.
+        points: feature point -> face-marker index.
+        fapu: unit name -> X0 in layout units.
+    Returns:
+        (map, skipped) with skipped {FAP number: reason}.
+    Raises:
+        FapError: no FAP at all can be produced (the message says why for each).
+    """
+    produced, skipped = plan_faps(points, fapu)
+    if not produced:
+        reasons = "; ".join(f"{n} {FAP_NAMES[n]}: {r}" for n, r in sorted(skipped.items()))
+        raise FapError(f"no FAP can be produced from this layout: {reasons}")
+    nb = np.asarray(neutral, dtype=np.float64)
+    comp = np.asarray(components, dtype=np.float64)
+    mu = np.asarray(space_mean, dtype=np.float64)
+    rows_a, rows_b = [], []
+    for fd, idx in produced:
+        axis, sign = DIRECTIONS[fd.direction]
+        c = sign * 1024.0 / fapu[fd.fapu]
+        col = 3 * idx + axis
+        rows_a.append(c * comp[:, col])
+        rows_b.append(c * (mu[col] - nb[idx, axis]))
+    return (
+        FapMap(tuple(fd.number for fd, _ in produced), np.array(rows_a), np.array(rows_b)),
+        skipped,
+    )
+
+
+def faps_from_markers(
+    markers: np.ndarray, neutral: np.ndarray, points: Mapping[str, int], fapu: Mapping[str, float]
+) -> tuple[tuple[int, ...], np.ndarray]:
+    """Reference (unrounded) FAPs straight from stabilised markers, without the viseme space.
+
+    Args:
+        markers: (..., n_face, 3).
+    Returns:
+        (numbers, values (..., n_fap)).
+    """
+    produced, _ = plan_faps(points, fapu)
+    m = np.asarray(markers, dtype=np.float64)
+    nb = np.asarray(neutral, dtype=np.float64)
+    out = []
+    for fd, idx in produced:
+        axis, sign = DIRECTIONS[fd.direction]
+        out.append(sign * 1024.0 / fapu[fd.fapu] * (m[..., idx, axis] - nb[idx, axis]))
+    return tuple(fd.number for fd, _ in produced), np.stack(out, axis=-1)

@@ -1,0 +1,231 @@
+"""The viseme space: PCA of stacked, head-stabilised face markers.
+
+A face frame is one vector ``d`` of ``D = 3 * n_face`` numbers (marker 0 x, y, z, marker 1 x, y, z, ...).
+The viseme space is ``e = T (d - mu)`` and back ``d = mu + T^T e``, with the rows of ``T`` the leading
+eigenvectors of the covariance of ``d`` over the training frames.
+
+The covariance is accumulated in chunks (:class:`CovarianceAccumulator`): each chunk is centred on its own
+mean and merged with the running total by the pairwise update of Chan, Golub and LeVeque, all in float64.
+Memory is O(D^2) whatever the number of frames, accumulators of several recordings merge, and the result
+equals ``np.cov(X, rowvar=False, bias=True)`` to rounding.
+
+Eigenvector signs are fixed (the component of largest magnitude is positive, ties to the lowest index) so a
+model trained twice on the same data is byte-identical.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class SpaceError(ValueError):
+    """A viseme space that cannot be built or used as asked."""
+
+
+class CovarianceAccumulator:
+    """Streaming mean and covariance of D-dimensional samples.
+
+    Feed it chunks of shape (n, D) with :meth:`add`; :meth:`merge` another accumulator; read
+    :attr:`mean` and :meth:`covariance`. Non-finite rows must be removed by the caller.
+    """
+
+    def __init__(self, dim: int) -> None:
+        if dim < 1:
+            raise SpaceError(f"dimension must be positive, got {dim}")
+        self.dim = int(dim)
+        self.n = 0
+        self._mean = np.zeros(self.dim)
+        self._m2 = np.zeros((self.dim, self.dim))
+
+    def add(self, x: np.ndarray) -> None:
+        """Add samples ``x``: (n, D) (or (D,) for one sample)."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim == 1:
+            x = x[None, :]
+        if x.ndim != 2 or x.shape[1] != self.dim:
+            raise SpaceError(f"samples must be (n, {self.dim}), got {tuple(x.shape)}")
+        nb = x.shape[0]
+        if nb == 0:
+            return
+        mb = x.mean(axis=0)
+        xc = x - mb
+        m2b = xc.T @ xc
+        self._combine(nb, mb, m2b)
+
+    def merge(self, other: CovarianceAccumulator) -> None:
+        """Fold ``other`` (same D) into this accumulator."""
+        if other.dim != self.dim:
+            raise SpaceError(f"cannot merge dimension {other.dim} into {self.dim}")
+        if other.n:
+            self._combine(other.n, other._mean, other._m2)
+
+    def _combine(self, nb: int, mb: np.ndarray, m2b: np.ndarray) -> None:
+        na = self.n
+        if na == 0:
+            self.n, self._mean, self._m2 = nb, mb.copy(), m2b.copy()
+            return
+        n = na + nb
+        delta = mb - self._mean
+        self._mean = self._mean + delta * (nb / n)
+        self._m2 = self._m2 + m2b + np.outer(delta, delta) * (na * nb / n)
+        self.n = n
+
+    @property
+    def mean(self) -> np.ndarray:
+        """(D,) sample mean."""
+        return self._mean.copy()
+
+    def covariance(self) -> np.ndarray:
+        """(D, D) covariance with divisor n (population form), symmetrised."""
+        if self.n == 0:
+            raise SpaceError("no samples accumulated")
+        c = self._m2 / self.n
+        return (c + c.T) * 0.5
+
+
+def fix_signs(vectors: np.ndarray) -> np.ndarray:
+    """Rows of ``vectors`` (K, D) flipped so each row's largest-|x| entry (first on ties) is positive."""
+    v = np.array(vectors, dtype=np.float64, copy=True)
+    if v.size == 0:
+        return v
+    idx = np.argmax(np.abs(np.round(v, 12)), axis=1)
+    signs = np.sign(v[np.arange(v.shape[0]), idx])
+    signs[signs == 0] = 1.0
+    return v * signs[:, None]
+
+
+@dataclass(frozen=True, eq=False)
+class VisemeSpace:
+    """PCA of stacked stabilised face markers (D = 3 * n_face).
+
+    Attributes:
+        mean: (D,) training mean ``mu``.
+        components: (K, D) orthonormal rows ``T``, signs fixed.
+        eigenvalues: (K,) variances along the components, descending.
+        total_variance: trace of the training covariance (variance of every component, kept or not).
+    """
+
+    mean: np.ndarray
+    components: np.ndarray
+    eigenvalues: np.ndarray
+    total_variance: float
+
+    def __post_init__(self) -> None:
+        mean = np.ascontiguousarray(self.mean, dtype=np.float64)
+        comp = np.ascontiguousarray(self.components, dtype=np.float64)
+        ev = np.ascontiguousarray(self.eigenvalues, dtype=np.float64)
+        if mean.ndim != 1 or comp.ndim != 2 or comp.shape[1] != mean.shape[0] or ev.shape != (comp.shape[0],):
+            raise SpaceError(
+                f"inconsistent viseme space: mean {mean.shape}, components {comp.shape}, "
+                f"eigenvalues {ev.shape}"
+            )
+        object.__setattr__(self, "mean", mean)
+        object.__setattr__(self, "components", comp)
+        object.__setattr__(self, "eigenvalues", ev)
+        object.__setattr__(self, "total_variance", float(self.total_variance))
+
+    @property
+    def dim(self) -> int:
+        """D, the length of a stacked face vector."""
+        return int(self.mean.shape[0])
+
+    @property
+    def k(self) -> int:
+        """K, the number of components kept."""
+        return int(self.components.shape[0])
+
+    @property
+    def explained(self) -> np.ndarray:
+        """(K,) fraction of the total variance each component carries."""
+        tv = self.total_variance if self.total_variance > 0 else 1.0
+        return self.eigenvalues / tv
+
+    @property
+    def noise_variance(self) -> float:
+        """Discarded variance per coordinate (sigma^2 of gap filling); floor 1e-9 of the total / D."""
+        d, k = self.dim, self.k
+        floor = 1e-9 * max(self.total_variance, 1e-300) / d
+        if d == k:
+            return floor
+        rest = (self.total_variance - float(self.eigenvalues.sum())) / (d - k)
+        return max(rest, floor)
+
+    def project(self, d: np.ndarray) -> np.ndarray:
+        """Viseme-space coordinates: (..., D) -> (..., K), ``e = T (d - mu)``."""
+        d = np.asarray(d, dtype=np.float64)
+        return (d - self.mean) @ self.components.T
+
+    def reconstruct(self, e: np.ndarray) -> np.ndarray:
+        """Stacked face vector: (..., K) -> (..., D), ``d = mu + T^T e``."""
+        e = np.asarray(e, dtype=np.float64)
+        return e @ self.components + self.mean
+
+    def residual(self, d: np.ndarray) -> np.ndarray:
+        """RMS over markers of the 3-D distance between ``d`` and its reconstruction: (..., D) -> (...)."""
+        d = np.asarray(d, dtype=np.float64)
+        r = d - self.reconstruct(self.project(d))
+        n = self.dim // 3
+        return np.sqrt(np.sum(r * r, axis=-1) / n)
+
+    def truncated(self, k: int) -> VisemeSpace:
+        """The same space keeping only the first ``k`` components."""
+        if not 1 <= k <= self.k:
+            raise SpaceError(f"cannot keep {k} of {self.k} components")
+        return VisemeSpace(self.mean, self.components[:k], self.eigenvalues[:k], self.total_variance)
+
+    def fill(self, d: np.ndarray, visible: np.ndarray) -> np.ndarray:
+        """Viseme-space estimate from the visible coordinates only.
+
+        Solves ``min_e ||W (mu + T^T e - d)||^2 + sigma^2 e^T Lambda^-1 e`` with ``W`` the 0/1 visibility
+        weights and ``sigma^2`` :attr:`noise_variance`:
+        ``(T_v T_v^T + sigma^2 Lambda^-1) e = T_v (d_v - mu_v)``.
+
+        Args:
+            d: (D,) face vector; entries where ``visible`` is False are ignored (may be NaN).
+            visible: (D,) bool.
+        Returns:
+            (K,) coordinates.
+        """
+        v = np.asarray(visible, dtype=bool)
+        tv = self.components[:, v]
+        rhs = tv @ (np.asarray(d, dtype=np.float64)[v] - self.mean[v])
+        lhs = tv @ tv.T
+        lam = np.maximum(self.eigenvalues, 1e-300)
+        lhs[np.diag_indices_from(lhs)] += self.noise_variance / lam
+        return np.asarray(np.linalg.solve(lhs, rhs))
+
+
+def fit_space(
+    acc: CovarianceAccumulator, *, variance: float | None = 0.99, components: int | None = None
+) -> VisemeSpace:
+    """Eigen-decompose the accumulated covariance and keep enough components.
+
+    Args:
+        acc: the accumulated training frames.
+        variance: keep the fewest leading components whose cumulative fraction reaches this (0 < v <= 1).
+        components: keep exactly this many (overrides ``variance``).
+    Returns:
+        the :class:`VisemeSpace`.
+    """
+    cov = acc.covariance()
+    w, v = np.linalg.eigh(cov)
+    order = np.argsort(w)[::-1]
+    w = np.clip(w[order], 0.0, None)
+    vecs = fix_signs(v[:, order].T)
+    total = float(np.trace(cov))
+    dim = acc.dim
+    if components is not None:
+        if not 1 <= components <= dim:
+            raise SpaceError(f"--components must be between 1 and {dim}, got {components}")
+        k = int(components)
+    else:
+        if variance is None or not 0.0 < variance <= 1.0:
+            raise SpaceError(f"--variance must be in (0, 1], got {variance}")
+        if total <= 0:
+            raise SpaceError("the training frames do not move: zero variance")
+        cum = np.cumsum(w) / total
+        k = int(np.searchsorted(cum, variance - 1e-12) + 1)
+        k = min(max(k, 1), dim)
+    return VisemeSpace(acc.mean, vecs[:k], w[:k], total)

@@ -1,0 +1,194 @@
+"""The per-frame pipeline: head fit -> stabilised face -> viseme space (gap filling) -> FAPs.
+
+``Pipeline.process(positions, t)`` is the one code path of the live daemon and of ``visemespace fap``. On
+the fast path (every face marker visible) it is the scalar quaternion head fit plus about ten numpy calls
+on preallocated arrays:
+
+1. head markers to Python floats, :func:`~.stabilise.fit_rigid` against the neutral head (MPEG-4 axes);
+2. face markers through ``x -> R x + t`` as one (n_face, 4) @ (4, 3) product into the stacked vector ``d``;
+3. ``e = T (d - mu)``; the reconstruction residual from ``|d - mu|^2 - |e|^2`` (T has orthonormal rows);
+4. ``fap = rint(A e + b)``.
+
+With face markers missing, ``e`` comes from the eigenvalue-regularised least squares of
+:meth:`~.pca.VisemeSpace.fill` on the visible coordinates (the solve matrix is cached per gap pattern).
+With fewer than 3 usable head markers the last head pose is held for ``hold_time`` seconds ("held"), then
+the frame is "lost": the face relaxes to the neutral face (``pcs`` = the neutral face's coordinates) and the
+residual is NaN.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .model import Model, ModelError
+from .stabilise import fit_rigid
+
+
+@dataclass(slots=True)
+class FrameResult:
+    """One processed frame. The arrays are REUSED by the next ``process()`` call: copy what you keep.
+
+    Attributes:
+        faps: (n_fap,) int32 in the order of ``model.fap_map.numbers``.
+        pcs: (K,) float64 viseme-space coordinates.
+        head: "ok", "held" or "lost".
+        filled: labels of the face markers the model filled in this frame.
+        residual: RMS over the visible face markers of their distance to the reconstruction (layout units).
+        head_residual: RMS distance of the head markers to the fitted neutral head (layout units).
+    """
+
+    faps: np.ndarray
+    pcs: np.ndarray
+    head: str
+    filled: tuple[str, ...]
+    residual: float
+    head_residual: float
+
+
+_CACHE_MAX = 64
+
+
+class Pipeline:
+    """Turns one frame of marker positions into FAPs with a trained :class:`~.model.Model`.
+
+    Not thread-safe: one pipeline per thread (it owns reusable buffers).
+    """
+
+    def __init__(self, model: Model, *, hold_time: float = 0.5) -> None:
+        if model.head_neutral.shape != (model.n_head, 3) or model.n_head < 3:
+            raise ModelError("the model holds no neutral head pose (needs 3 or more head markers)")
+        if not hold_time >= 0:
+            raise ValueError(f"hold_time must be >= 0 seconds, got {hold_time}")
+        self.model = model
+        self.hold_time = float(hold_time)
+        sp = model.space
+        self._nh = model.n_head
+        self._nf = model.n_face
+        self._nl = len(model.labels)
+        self._dst = model.head_neutral.tolist()
+        self._T = np.ascontiguousarray(sp.components)
+        self._mu = sp.mean
+        self._A = model.fap_map.A
+        self._b = model.fap_map.b
+        self._hom = np.ones((self._nf, 4))
+        self._g = np.zeros((4, 3))
+        self._s = np.zeros((self._nf, 3))
+        self._d = self._s.reshape(-1)
+        self._dm = np.zeros(sp.dim)
+        self._f = np.zeros(len(model.fap_map.numbers))
+        e_neutral = sp.project(model.neutral.reshape(-1))
+        self._e_neutral = e_neutral
+        self._f_neutral = np.rint(model.fap_map.values(e_neutral)).astype(np.int32)
+        self._fill_cache: dict[bytes, tuple[np.ndarray, np.ndarray, tuple[str, ...]]] = {}
+        self._result = FrameResult(
+            faps=np.zeros(len(model.fap_map.numbers), dtype=np.int32),
+            pcs=np.zeros(sp.k),
+            head="lost",
+            filled=(),
+            residual=math.nan,
+            head_residual=math.nan,
+        )
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the held head pose (the next frame without a head fit is "lost")."""
+        self._last_ok_t = -math.inf
+        self._have_pose = False
+
+    def process(self, positions: np.ndarray, t: float) -> FrameResult:
+        """Process one frame.
+
+        Args:
+            positions: (len(model.labels), 3) float64 in ``model.labels`` order, NaN = missing.
+            t: the frame's time in seconds (only differences matter: for the head-pose hold).
+        Returns:
+            the pipeline's :class:`FrameResult` (reused by the next call).
+        """
+        res = self._result
+        nh = self._nh
+        head = positions[:nh].tolist()
+        src = []
+        dst = []
+        for i, p in enumerate(head):
+            if p[0] == p[0] and p[1] == p[1] and p[2] == p[2]:
+                src.append(p)
+                dst.append(self._dst[i])
+        fit = fit_rigid(src, dst) if len(src) >= 3 else None
+        g = self._g
+        if fit is not None:
+            r, tr, rms = fit
+            g[:] = ((r[0], r[3], r[6]), (r[1], r[4], r[7]), (r[2], r[5], r[8]), tr)
+            self._have_pose = True
+            self._last_ok_t = t
+            res.head = "ok"
+            res.head_residual = rms
+        elif self._have_pose and t - self._last_ok_t <= self.hold_time:
+            res.head = "held"  # g keeps the last pose
+            res.head_residual = math.nan
+        else:
+            res.head = "lost"
+            res.head_residual = math.nan
+            res.pcs[:] = self._e_neutral
+            res.faps[:] = self._f_neutral
+            res.filled = ()
+            res.residual = math.nan
+            return res
+        self._hom[:, :3] = positions[nh : self._nl]
+        np.dot(self._hom, g, out=self._s)
+        dm = self._dm
+        np.subtract(self._d, self._mu, out=dm)
+        e = res.pcs
+        np.dot(self._T, dm, out=e)
+        if e[0] == e[0]:
+            r2 = float(np.dot(dm, dm)) - float(np.dot(e, e))
+            res.residual = math.sqrt(r2 / self._nf) if r2 > 0.0 else 0.0
+            res.filled = ()
+        else:
+            self._fill(res)
+        np.dot(self._A, e, out=self._f)
+        self._f += self._b
+        np.rint(self._f, out=res.faps, casting="unsafe")
+        return res
+
+    def _fill(self, res: FrameResult) -> None:
+        """Slow path: some face coordinates are NaN; estimate e from the visible ones."""
+        d = self._d
+        vis_m = np.isfinite(self._s).all(axis=1)
+        key = vis_m.tobytes()
+        entry = self._fill_cache.get(key)
+        if entry is None:
+            vis = np.repeat(vis_m, 3)
+            tv = self._T[:, vis]
+            lhs = tv @ tv.T
+            lam = np.maximum(self.model.space.eigenvalues, 1e-300)
+            lhs[np.diag_indices_from(lhs)] += self.model.space.noise_variance / lam
+            solve = np.linalg.solve(lhs, tv)  # (K, n_visible): e = solve @ (d_v - mu_v)
+            labels = self.model.face_labels
+            filled = tuple(labels[i] for i in np.flatnonzero(~vis_m).tolist())
+            if len(self._fill_cache) >= _CACHE_MAX:
+                self._fill_cache.pop(next(iter(self._fill_cache)))
+            entry = (vis, solve, filled)
+            self._fill_cache[key] = entry
+        vis, solve, filled = entry
+        e = res.pcs
+        nv = int(vis.sum())
+        if nv == 0:
+            e[:] = 0.0
+            res.residual = math.nan
+        else:
+            dv = d[vis] - self._mu[vis]
+            np.dot(solve, dv, out=e)
+            r = dv - e @ self._T[:, vis]
+            res.residual = math.sqrt(float(r @ r) / (nv // 3))
+        res.filled = filled
+
+    def stabilised(self) -> np.ndarray:
+        """(n_face, 3) the last frame's stabilised face markers (NaN where missing); a view, reused."""
+        return self._s
+
+    def face(self) -> np.ndarray:
+        """(n_face, 3) the last frame's reconstructed (denoised, gap-filled) face markers (a new array)."""
+        return self.model.faces(self._result.pcs)
