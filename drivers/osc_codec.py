@@ -262,7 +262,8 @@ class OSCFrameDecoder:
         if len(raw) == self._fast_len:
             words = np.frombuffer(raw, dtype=np.uint32)
             if np.bitwise_and(words, self._skel_mask).tobytes() == self._skel:
-                pos = words.view(_BE_F4)[self._word_idx].reshape(len(self.labels), 3).astype(np.float64)
+                with np.errstate(invalid="ignore"):  # a signalling NaN from the wire is still just a gap
+                    pos = words.view(_BE_F4)[self._word_idx].reshape(len(self.labels), 3).astype(np.float64)
                 return self._frame(_DATA_ARGS_SIGNED.unpack_from(raw, self._data_at), pos)
         return self._decode_slow(raw)
 
