@@ -262,8 +262,8 @@ def test_driver_counts_every_rejected_fuzzed_datagram(driver):
     sentinel = encode_frame(777, 0, ("end",), np.zeros((1, 3)))
     frames = 0
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        for data in datagrams:
-            s.sendto(data, ("127.0.0.1", driver.address[1]))
+        for packet in datagrams:
+            s.sendto(packet, ("127.0.0.1", driver.address[1]))
         s.sendto(sentinel, ("127.0.0.1", driver.address[1]))
         while True:
             frame = driver.read(5.0)
