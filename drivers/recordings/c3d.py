@@ -164,8 +164,6 @@ def scan_c3d(raw: bytes) -> C3DScan:
     for required in ("POINT", "ANALOG", "FORCE_PLATFORM"):
         if required not in scan.groups:
             scan.warnings.append(f"no {required} group")
-    if "POINT" in scan.groups and "UNITS" not in scan.groups["POINT"]:
-        scan.warnings.append("no POINT:UNITS")
     return scan
 
 
@@ -338,6 +336,11 @@ def read_c3d(path: str | Path, *, assume_units: str | None = None) -> Recording:
             if key.startswith("LABELS"):
                 groups.setdefault("POINT", {}).setdefault(key, value)
 
+    if scan is not None:
+        h = scan.header
+        announced = int(_first(scan.param("POINT", "FRAMES")) or h["last_frame"] - h["first_frame"] + 1)
+        if announced != xyz.shape[0] and not any("frames its header announces" in w for w in warnings):
+            warnings.append(f"file holds {xyz.shape[0]} of the {announced} frames its header announces")
     n_points = xyz.shape[1]
     labels = _labels(groups, n_points, warnings)
     units = _units(scan.groups if scan is not None else groups, assume_units, warnings)

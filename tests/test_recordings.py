@@ -1,0 +1,419 @@
+"""Recordings: CSV and C3D round trips, the real AnimFace CSVs, non-conforming C3D files built byte by
+byte from the format description, TRC files written by hand, unit conversion."""
+
+from __future__ import annotations
+
+import logging
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from visemespace.drivers.recordings import Recording, RecordingError, load_recording, save_recording
+from visemespace.drivers.recordings.c3d import read_c3d, scan_c3d, write_c3d
+from visemespace.drivers.recordings.csv import read_csv, write_csv
+from visemespace.drivers.recordings.trc import read_trc
+
+ANIMFACE = {"JawMoCap": 1590, "CheeksMoCap": 1499, "EyebrowsMoCap": 902, "NoseMoCap": 962}
+
+
+def make_rec(n_frames=7, labels=("a", "b", "c"), *, dtype=np.float64, seed=0, **kw) -> Recording:
+    rng = np.random.default_rng(seed)
+    pos = (rng.normal(size=(n_frames, len(labels), 3)) * 100).astype(dtype).astype(np.float64)
+    pos[2, 1] = np.nan
+    pos[4, 0] = np.nan
+    return Recording(labels, pos, kw.pop("rate", 120.0), **kw)
+
+
+# ---------------------------------------------------------------- C3D bytes from the format description
+
+
+def _group(gid: int, name: str, desc: str = "") -> tuple[bytes, bytes]:
+    return struct.pack("<bb", len(name), -gid) + name.encode(), bytes([len(desc)]) + desc.encode()
+
+
+def _param(gid: int, name: str, value, e: str) -> tuple[bytes, bytes]:
+    if isinstance(value, list):  # text: a 2-D char array, one row per string
+        width = max([len(v) for v in value] + [1])
+        data = b"".join(v.encode().ljust(width) for v in value)
+        head = struct.pack("<bB", -1, 2) + bytes([width, len(value)])
+    else:
+        arr = np.asarray(value)
+        kind = 4 if arr.dtype.kind == "f" else 2
+        data = arr.astype(e + ("f4" if kind == 4 else "i2")).tobytes()
+        head = struct.pack("<bB", kind, arr.ndim) + bytes(arr.shape)
+    return struct.pack("<bb", len(name), gid) + name.encode(), head + data + b"\0"
+
+
+def build_c3d(
+    xyz: np.ndarray,
+    labels: list[str],
+    *,
+    rate: float = 100.0,
+    residual: np.ndarray | None = None,
+    scale: float = -1.0,
+    processor: int = 84,
+    first_frame: int = 1,
+    units: str | None = "mm",
+    analog: bool = True,
+    force_platform: bool = True,
+    labels_split: int | None = None,
+    declared_blocks: int | None = None,
+    trial_start: int | None = None,
+) -> bytes:
+    """C3D bytes: 512-byte header, parameter blocks, then per frame X Y Z residual for each point.
+
+    Float data when ``scale`` < 0, else int16 multiplied by ``scale``. Intel (84) or MIPS (86) byte order.
+    """
+    e = ">" if processor == 86 else "<"
+    n_frames, n_points, _ = xyz.shape
+    residual = np.zeros((n_frames, n_points)) if residual is None else residual
+    split = len(labels) if labels_split is None else labels_split
+    params = [(1, "USED", np.int16(n_points)), (1, "LABELS", labels[:split])]
+    if labels_split is not None:
+        params.append((1, "LABELS2", labels[split:]))
+    params += [(1, "RATE", np.float32(rate)), (1, "SCALE", np.float32(scale))]
+    params.append((1, "FRAMES", np.int16(n_frames)))
+    if units is not None:
+        params.append((1, "UNITS", [units]))
+    groups = [_group(1, "POINT")]
+    if analog:
+        groups.append(_group(2, "ANALOG"))
+        params += [(2, "USED", np.int16(0)), (2, "RATE", np.float32(rate))]
+    if force_platform:
+        groups.append(_group(3, "FORCE_PLATFORM"))
+        params.append((3, "USED", np.int16(0)))
+    if trial_start is not None:
+        groups.append(_group(4, "TRIAL"))
+        words = np.array([trial_start & 0xFFFF, trial_start >> 16], np.int16)
+        params.append((4, "ACTUAL_START_FIELD", words))
+    records = groups + [_param(g, n, v, e) for g, n, v in params]
+    records.insert(1, _param(1, "DATA_START", np.int16(0), e))  # patched below
+    size = 4 + sum(len(a) + 2 + len(b) for a, b in records)
+    n_blocks = (size + 511) // 512
+    data_start = 2 + n_blocks
+    records[1] = _param(1, "DATA_START", np.int16(data_start), e)
+    section = bytearray([1, 0x50, n_blocks if declared_blocks is None else declared_blocks, processor])
+    for i, (name_part, body) in enumerate(records):
+        offset = 0 if i == len(records) - 1 else 2 + len(body)
+        section += name_part + struct.pack(e + "h", offset) + body
+    section = section.ljust(n_blocks * 512, b"\0")
+    header = bytearray(512)
+    header[0], header[1] = 2, 0x50
+    struct.pack_into(e + "HHHHH", header, 2, n_points, 0, first_frame, first_frame + n_frames - 1, 10)
+    struct.pack_into(e + "fHHf", header, 12, scale, data_start, 0, rate)
+    frames = np.zeros((n_frames, n_points, 4))
+    frames[:, :, 3] = residual
+    if scale < 0:
+        frames[:, :, :3] = xyz
+        data = frames.astype(e + "f4").tobytes()
+    else:
+        frames[:, :, :3] = np.rint(xyz / scale)
+        data = frames.astype(e + "i2").tobytes()
+    return bytes(header) + bytes(section) + data
+
+
+def _grid(n_frames=6, n_points=3) -> np.ndarray:
+    """Float32-exact, non-zero coordinates (n_frames, n_points, 3)."""
+    return np.arange(n_frames * n_points * 3, dtype=np.float64).reshape(n_frames, n_points, 3) * 0.25 + 1.0
+
+
+# ---------------------------------------------------------------- CSV
+
+
+def test_csv_round_trip_is_exact_with_gaps_frames_units_rate(tmp_path: Path) -> None:
+    rec = make_rec(units="cm", frame_numbers=np.array([10, 11, 12, 14, 15, 16, 20]))
+    rec = Recording(rec.labels, rec.positions, 119.88, "cm", rec.frame_numbers, rec.frame_numbers / 119.88)
+    write_csv(rec, tmp_path / "take.csv")
+    back = read_csv(tmp_path / "take.csv")
+    assert back.labels == rec.labels
+    assert np.array_equal(back.positions, rec.positions, equal_nan=True)
+    assert np.array_equal(back.frame_numbers, rec.frame_numbers)
+    assert np.array_equal(back.times, rec.times)
+    assert back.rate == 119.88 and back.units == "cm" and back.warnings == ()
+    assert np.isnan(back.positions[2, 1]).all() and np.isnan(back.positions[4, 0]).all()
+    text = (tmp_path / "take.csv").read_text().splitlines()
+    assert text[:2] == ["# units: cm", "# rate: 119.88"]
+    assert text[2].startswith("time_s,frame,a_x,a_y,a_z,b_x")
+
+
+def test_csv_round_trip_float32_values(tmp_path: Path) -> None:
+    rec = make_rec(dtype=np.float32, seed=3)
+    save_recording(rec, tmp_path / "f32.csv")
+    back = load_recording(tmp_path / "f32.csv")
+    assert np.array_equal(back.positions, rec.positions, equal_nan=True)
+    assert np.array_equal(back.positions.astype(np.float32), rec.positions.astype(np.float32), equal_nan=True)
+
+
+def test_csv_without_frame_column_or_units(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    p = tmp_path / "plain.csv"
+    p.write_text("time_s,M_x,M_y,M_z\n0.00000,1,2,3\n0.01667,,nan,\n0.03333,4,5,6\n0.06667,7,8,9\n")
+    with caplog.at_level(logging.WARNING):
+        rec = read_csv(p)
+    assert rec.units == "mm" and rec.warnings and "units" in rec.warnings[0]
+    assert any("units" in r.getMessage() for r in caplog.records)
+    assert rec.rate == 60.0  # median dt, refined over the take and rounded where the stamps allow
+    assert rec.frame_numbers.tolist() == [0, 1, 2, 4]  # the missing row is a missing frame
+    assert np.isnan(rec.positions[1, 0]).all() and rec.positions[3, 0].tolist() == [7, 8, 9]
+    rec_cm = read_csv(p, assume_units="cm")
+    assert rec_cm.units == "cm" and rec_cm.warnings == ()
+
+
+def test_csv_header_comments_win(tmp_path: Path) -> None:
+    p = tmp_path / "c.csv"
+    p.write_text("# exported by hand\n# units: m\n# rate: 250\ntime_s,M_x,M_y,M_z\n0.0,1,2,3\n0.5,1,2,3\n")
+    rec = read_csv(p, assume_units="cm")
+    assert rec.units == "m" and rec.rate == 250.0 and rec.frame_numbers.tolist() == [0, 1]
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("time_s,M_x,M_y,M_z\n0.0,1,2,3\n0.0,1,2,3\n", "not increasing"),
+        ("time_s,M_x,M_y,M_z\n0.1,1,2,3\n0.0,1,2,3\n", "not increasing"),
+        ("t,M_x,M_y,M_z\n0.0,1,2,3\n", "time_s"),
+        ("time_s,M_x,M_y\n0.0,1,2\n", "multiple of 3"),
+        ("time_s,M_x,M_y,N_z\n0.0,1,2,3\n", "not a marker triple"),
+        ("time_s,M_x,M_y,M_z\n0.0,1,2,3\n0.1,1,zwei,3\n", "bad data row"),
+        ("time_s,M_x,M_y,M_z\n0.0,1,2,3\n0.1,1,2\n", "bad data row"),
+        ("# units: inch\ntime_s,M_x,M_y,M_z\n0.0,1,2,3\n0.1,1,2,3\n", "unknown units"),
+        ("time_s,M_x,M_y,M_z\n0.0,1,2,3\n", "rate"),
+        ("time_s,frame,M_x,M_y,M_z\n0.0,0.5,1,2,3\n0.1,1,1,2,3\n", "whole numbers"),
+        ("# only a comment\n", "no header"),
+    ],
+)
+def test_csv_errors(tmp_path: Path, text: str, message: str) -> None:
+    p = tmp_path / "bad.csv"
+    p.write_text(text)
+    with pytest.raises(RecordingError, match=message):
+        read_csv(p, assume_units="mm")
+
+
+def test_real_animface_csvs(animface: Path) -> None:
+    for name, frames in ANIMFACE.items():
+        rec = load_recording(animface / f"{name}.csv", assume_units="cm")
+        assert rec.n_frames == frames, name
+        assert rec.n_markers == 41 and rec.rate == 60.0 and rec.units == "cm" and rec.warnings == ()
+        assert rec.labels[0] == "ForeHead_M" and rec.labels[-1] == "Chin_L2" and "Rcheek_up" in rec.labels
+        assert np.isfinite(rec.positions).all()  # README: no gaps
+        assert rec.frame_numbers.tolist() == list(range(frames))
+        assert abs(rec.duration - frames / 60.0) < 1e-9
+    jaw = load_recording(animface / "JawMoCap.csv", assume_units="cm")
+    assert jaw.positions[0, 0].tolist() == [14.1238, 84.1557, 3.4806]  # first row of the file, exactly
+    lip_gap = np.linalg.norm(jaw.select(["Mouth_Up"])[:, 0] - jaw.select(["Mouth_Down"])[:, 0], axis=1)
+    assert round(lip_gap.min(), 1) == 3.4 and round(lip_gap.max(), 1) == 8.1  # README: lip gap 3.4-8.1 cm
+
+
+def test_real_csv_round_trip(animface: Path, tmp_path: Path) -> None:
+    rec = load_recording(animface / "NoseMoCap.csv", assume_units="cm")
+    save_recording(rec, tmp_path / "nose.csv")
+    back = load_recording(tmp_path / "nose.csv")
+    assert np.array_equal(back.positions, rec.positions) and back.rate == rec.rate and back.units == "cm"
+
+
+# ---------------------------------------------------------------- units
+
+
+def test_unit_conversion(tmp_path: Path, animface: Path) -> None:
+    rec = make_rec(units="cm")
+    mm = rec.converted("mm")
+    assert mm.units == "mm" and np.allclose(mm.positions, rec.positions * 10, equal_nan=True)
+    assert np.allclose(mm.converted("m").positions, rec.positions / 100, equal_nan=True)
+    assert rec.converted("cm") is rec
+    with pytest.raises(RecordingError, match="unknown units"):
+        rec.converted("in")
+    jaw_cm = load_recording(animface / "JawMoCap.csv", assume_units="cm")
+    jaw_mm = load_recording(animface / "JawMoCap.csv", assume_units="cm", units="mm")
+    assert jaw_mm.units == "mm" and np.allclose(jaw_mm.positions, jaw_cm.positions * 10)
+    save_recording(rec, tmp_path / "m.csv")
+    assert load_recording(tmp_path / "m.csv", assume_units="m").units == "cm"  # the file says cm
+
+
+def test_load_recording_errors(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError):
+        load_recording(tmp_path / "none.csv")
+    (tmp_path / "x.txt").write_text("")
+    with pytest.raises(RecordingError, match="unknown recording format"):
+        load_recording(tmp_path / "x.txt")
+    with pytest.raises(RecordingError, match="cannot write"):
+        save_recording(make_rec(), tmp_path / "x.trc")
+
+
+# ---------------------------------------------------------------- C3D
+
+
+def test_c3d_round_trip_gaps_and_frame_numbers(tmp_path: Path) -> None:
+    rec = make_rec(dtype=np.float32, units="cm", frame_numbers=np.arange(100, 107), rate=250.0)
+    save_recording(rec, tmp_path / "t.c3d")
+    back = load_recording(tmp_path / "t.c3d")
+    assert back.labels == rec.labels and back.units == "cm" and back.rate == 250.0
+    assert np.array_equal(back.positions, rec.positions, equal_nan=True)
+    assert back.frame_numbers.tolist() == list(range(100, 107))
+    assert back.warnings == ()
+
+
+def test_c3d_missing_frame_numbers_become_gaps(tmp_path: Path) -> None:
+    rec = make_rec(n_frames=5, dtype=np.float32, frame_numbers=np.array([5, 6, 8, 9, 10]))
+    write_c3d(rec, tmp_path / "holes.c3d")
+    back = read_c3d(tmp_path / "holes.c3d")
+    assert back.frame_numbers.tolist() == [5, 6, 7, 8, 9, 10]
+    assert np.isnan(back.positions[2]).all()
+    assert np.array_equal(back.positions[[0, 1, 3, 4, 5]], rec.positions, equal_nan=True)
+
+
+def test_c3d_hand_built_conforming(tmp_path: Path) -> None:
+    xyz = _grid()
+    p = tmp_path / "ok.c3d"
+    p.write_bytes(build_c3d(xyz, ["A", "B", "C"], rate=200.0, first_frame=31, units="m"))
+    rec = read_c3d(p)
+    assert rec.labels == ("A", "B", "C") and rec.rate == 200.0 and rec.units == "m"
+    assert np.array_equal(rec.positions, xyz) and rec.warnings == ()
+    assert rec.frame_numbers.tolist() == list(range(30, 36))  # C3D counts from 1
+
+
+def test_c3d_without_analog_and_force_platform_groups(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    xyz = _grid()
+    p = tmp_path / "points_only.c3d"
+    p.write_bytes(build_c3d(xyz, ["A", "B", "C"], analog=False, force_platform=False))
+    scan = scan_c3d(p.read_bytes())
+    assert set(scan.groups) == {"POINT"}
+    with caplog.at_level(logging.WARNING):
+        rec = read_c3d(p)
+    assert np.array_equal(rec.positions, xyz)
+    assert "no ANALOG group" in rec.warnings and "no FORCE_PLATFORM group" in rec.warnings
+    logged = " ".join(r.getMessage() for r in caplog.records)
+    assert "no ANALOG group" in logged and "no FORCE_PLATFORM group" in logged
+
+
+def test_c3d_integer_format_labels2_trial_start(tmp_path: Path) -> None:
+    xyz = _grid(n_points=5)
+    labels = ["m1", "m2", "m3", "m4", "m5"]
+    p = tmp_path / "int.c3d"
+    p.write_bytes(build_c3d(xyz, labels, scale=0.05, labels_split=3, trial_start=70000 + 1))
+    rec = read_c3d(p)
+    assert rec.labels == tuple(labels)
+    assert np.allclose(rec.positions, xyz, atol=0.05 / 2 + 1e-6)
+    assert rec.frame_numbers[0] == 70000  # TRIAL:ACTUAL_START_FIELD, two 16-bit words, from 1
+
+
+def test_c3d_gaps_from_residual_and_zeros(tmp_path: Path) -> None:
+    xyz = _grid()
+    residual = np.zeros(xyz.shape[:2])
+    residual[1, 2] = -1.0
+    xyz[3, 0] = 0.0
+    p = tmp_path / "gaps.c3d"
+    p.write_bytes(build_c3d(xyz, ["A", "B", "C"], residual=residual))
+    rec = read_c3d(p)
+    gaps = np.isnan(rec.positions).all(axis=2)
+    assert gaps.sum() == 2 and gaps[1, 2] and gaps[3, 0]
+
+
+def test_c3d_refused_by_ezc3d_read_by_builtin_reader(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    xyz = _grid()
+    raw = bytearray(build_c3d(xyz, ["A", "B", "C"], rate=60.0))
+    at = raw.find(b"SCALE")
+    raw[at + 7] = 3  # the parameter's data type byte: 3 is no C3D type; ezc3d gives up on the file
+    p = tmp_path / "bad_param.c3d"
+    p.write_bytes(bytes(raw))
+    with caplog.at_level(logging.WARNING):
+        rec = read_c3d(p)
+    assert np.array_equal(rec.positions, xyz) and rec.rate == 60.0 and rec.labels == ("A", "B", "C")
+    assert any("built-in reader" in w for w in rec.warnings)
+    assert any("SCALE unreadable" in w for w in rec.warnings)
+    assert any("built-in reader" in r.getMessage() for r in caplog.records)
+
+
+def test_c3d_big_endian_mips(tmp_path: Path) -> None:
+    xyz = _grid()
+    p = tmp_path / "mips.c3d"
+    p.write_bytes(build_c3d(xyz, ["A", "B", "C"], processor=86))
+    rec = read_c3d(p)
+    assert np.array_equal(rec.positions, xyz) and rec.labels == ("A", "B", "C")
+
+
+def test_c3d_odd_parameter_blocks_and_truncation(tmp_path: Path) -> None:
+    labels = [f"Marker_{i:03d}" for i in range(60)]  # enough labels for 2 parameter blocks
+    xyz = np.ones((4, 60, 3)) + np.arange(60)[None, :, None]
+    raw = build_c3d(xyz, labels, declared_blocks=1)
+    p = tmp_path / "blocks.c3d"
+    p.write_bytes(raw)
+    rec = read_c3d(p)
+    assert rec.labels == tuple(labels) and np.array_equal(rec.positions, xyz)
+    assert any("says 1 block(s)" in w for w in rec.warnings)
+    frame_bytes = 60 * 16
+    p.write_bytes(build_c3d(xyz, labels)[: -frame_bytes - 7])  # last frame and a bit cut off
+    rec = read_c3d(p)
+    assert rec.n_frames < 4 and any("frames its header announces" in w for w in rec.warnings)
+
+
+def test_c3d_missing_units_and_not_a_c3d(tmp_path: Path) -> None:
+    p = tmp_path / "nounits.c3d"
+    p.write_bytes(build_c3d(_grid(), ["A", "B", "C"], units=None))
+    assert read_c3d(p, assume_units="cm").units == "cm"
+    rec = read_c3d(p)
+    assert rec.units == "mm" and any("POINT:UNITS" in w for w in rec.warnings)
+    junk = tmp_path / "junk.c3d"
+    junk.write_bytes(b"hello" * 300)
+    with pytest.raises(RecordingError):
+        read_c3d(junk)
+
+
+# ---------------------------------------------------------------- TRC
+
+TRC = (
+    "PathFileType\t4\t(X/Y/Z)\ttake.trc\n"
+    "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames\n"
+    "120.00\t120.00\t3\t2\tmm\t120.00\t1\t3\n"
+    "Frame#\tTime\tLip\t\t\tChin\t\t\n"
+    "\t\tX1\tY1\tZ1\tX2\tY2\tZ2\n"
+    "\n"
+    "1\t0.000000\t1.5\t2.5\t3.5\t-4.0\t5.0\t6.0\n"
+    "2\t0.008333\t1.25\t2.5\t3.5\t\t\t\n"
+    "3\t0.016667\t1.0\t2.5\t3.5\n"
+)
+
+
+def test_trc_reader(tmp_path: Path) -> None:
+    p = tmp_path / "take.trc"
+    p.write_text(TRC)
+    rec = load_recording(p)
+    assert rec.labels == ("Lip", "Chin") and rec.rate == 120.0 and rec.units == "mm"
+    assert rec.frame_numbers.tolist() == [0, 1, 2]
+    assert rec.times.tolist() == [0.0, 0.008333, 0.016667]
+    assert rec.positions[0].tolist() == [[1.5, 2.5, 3.5], [-4.0, 5.0, 6.0]]
+    assert rec.positions[1, 0].tolist() == [1.25, 2.5, 3.5]
+    assert np.isnan(rec.positions[1, 1]).all() and np.isnan(rec.positions[2, 1]).all()
+    assert rec.warnings == ()
+    assert load_recording(p, units="m").positions[0, 0, 0] == pytest.approx(0.0015)
+
+
+def test_trc_odd_headers(tmp_path: Path) -> None:
+    p = tmp_path / "odd.trc"
+    p.write_text(TRC.replace("\tmm\t", "\tfurlong\t").replace("\t3\t2\t", "\t5\t2\t"))
+    rec = read_trc(p, assume_units="cm")
+    assert rec.units == "cm" and len(rec.warnings) == 2
+    assert any("NumFrames 5" in w for w in rec.warnings)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda s: s.replace("PathFileType", "Nope"), "not a TRC"),
+        (lambda s: s.replace("120.00\t120.00", "0\t0"), "DataRate"),
+        (lambda s: s.replace("Frame#", "Frame"), "Frame#"),
+        (lambda s: s.replace("1.25", "x"), "not a number"),
+        (lambda s: s.replace("0.016667", "0.001"), "not increasing"),
+        (lambda s: s.replace("\n3\t", "\n2\t"), "increase"),
+        (lambda s: s + "4\t0.03\t1\t2\t3\t4\t5\t6\t7\n", "cells"),
+    ],
+)
+def test_trc_errors(tmp_path: Path, edit, message: str) -> None:
+    p = tmp_path / "bad.trc"
+    p.write_text(edit(TRC))
+    with pytest.raises(RecordingError, match=message):
+        read_trc(p)
