@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from ..drivers.qtm import parse_frames
 from ..drivers.qtm_codec import (
     COMPONENT_NAMES,
     GREETING,
@@ -45,7 +46,6 @@ from ..drivers.qtm_codec import (
     encode_xml,
     version_key,
 )
-from ..drivers.qtm import parse_frames
 from ..drivers.recordings import Recording
 from .replay import Disconnect, Replay, ReplayOptions
 
