@@ -160,6 +160,14 @@ def test_csv_without_frame_column_or_units(tmp_path: Path, caplog: pytest.LogCap
     assert rec_cm.units == "cm" and rec_cm.warnings == ()
 
 
+def test_csv_blank_cells_and_crlf(tmp_path: Path) -> None:
+    p = tmp_path / "ws.csv"
+    p.write_bytes(b"time_s,M_x,M_y,M_z\r\n0.0, 1 ,2,3\r\n0.1, ,2,\r\n\r\n")
+    rec = read_csv(p, assume_units="mm")
+    assert rec.positions[0, 0].tolist() == [1.0, 2.0, 3.0] and rec.rate == 10.0
+    assert np.isnan(rec.positions[1, 0, [0, 2]]).all() and rec.positions[1, 0, 1] == 2.0
+
+
 def test_csv_header_comments_win(tmp_path: Path) -> None:
     p = tmp_path / "c.csv"
     p.write_text("# exported by hand\n# units: m\n# rate: 250\ntime_s,M_x,M_y,M_z\n0.0,1,2,3\n0.5,1,2,3\n")

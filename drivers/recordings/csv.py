@@ -34,7 +34,7 @@ from . import UNIT_SCALE, Recording, RecordingError
 log = logging.getLogger(__name__)
 
 _AXES = ("_x", "_y", "_z")
-_EMPTY_CELL = re.compile(r"(?<=,)(?=,|$)|^(?=,)", re.MULTILINE)
+_EMPTY_CELL = re.compile(r"(?<=,)[ \t]*(?=,|$)|^[ \t]*(?=,)", re.MULTILINE)
 
 
 def _parse_comments(lines: list[str], path: Path) -> tuple[dict[str, str], int]:
