@@ -245,7 +245,7 @@ class ViconStream:
         if recs and n:
             col, pos = self._columns(recs[-1])
             positions[col] = pos
-            valid[col] = True
+            valid[col] = np.isfinite(pos).all(axis=1)  # a NaN from the wire is a gap too
         rate = self.rate
         return MarkerFrame(frame_id, frame_id / rate if rate else None, t_recv, self.labels, positions, valid)
 
