@@ -223,8 +223,10 @@ def parse_layout(text: str, source: str = "<string>") -> Layout:
     fapu_t = _table(doc, "fapu", source, required=False)
     fapu: dict[str, float] = {}
     for key, value in fapu_t.items():
-        if isinstance(value, bool) or not isinstance(value, int | float) or not (
-            math.isfinite(value) and value > 0
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not (math.isfinite(value) and value > 0)
         ):
             raise LayoutError(f"{source}: [fapu] {key} = {value!r} must be a positive number ({units})")
         fapu[key] = float(value)
