@@ -40,11 +40,16 @@ def span_frames(times: np.ndarray, span: tuple[float, float]) -> np.ndarray:
     return idx
 
 
-def stillest_span(face: np.ndarray, head: np.ndarray, rate: float, window: float = 0.5) -> tuple[int, int]:
-    """Frames ``[start, stop)`` of the ``window``-second span where the face moves least.
+def stillest_span(
+    face: np.ndarray, head: np.ndarray, rate: float, window: float = 0.5, still_fraction: float = 0.1
+) -> tuple[int, int]:
+    """Frames ``[start, stop)`` of a ``window``-second span where the face is still and at rest.
 
     Speed is the mean over face markers of the frame-to-frame displacement, measured relative to the head
     markers' centroid (so a head translation is not taken for face motion). Frames with gaps count as moving.
+    A performer also holds poses still (a jaw held open), so among the stillest ``still_fraction`` of the
+    windows the one whose mean face is closest to the take's median face (the pose the face returns to
+    most) wins.
 
     Args:
         face: (n, n_face, 3) raw face markers; head: (n, n_head, 3) raw head markers; rate: frames/s.
@@ -62,9 +67,16 @@ def stillest_span(face: np.ndarray, head: np.ndarray, rate: float, window: float
     step = np.where(np.isfinite(step), step, np.inf)
     cs = np.concatenate([[0.0], np.cumsum(np.where(np.isfinite(step), step, 1e300))])
     sums = cs[w - 1 :] - cs[: -(w - 1)]  # window of w frames = w-1 steps
-    start = int(np.argmin(sums))
-    if not sums[start] < 1e299:
+    if not sums.min() < 1e299:
         raise NeutralError("no span of the take is free of gaps: give --neutral START:END")
+    thr = np.quantile(sums[sums < 1e299], still_fraction)
+    typical = np.nanmedian(rel, axis=0)
+    dist = np.linalg.norm(rel - typical, axis=2).mean(axis=1)  # (n,)
+    dist = np.where(np.isfinite(dist), dist, 1e300)
+    cd = np.concatenate([[0.0], np.cumsum(dist)])
+    wdist = cd[w:] - cd[:-w]  # (n - w + 1,) windows of w frames
+    score = np.where(sums <= thr, wdist[: sums.shape[0]], np.inf)
+    start = int(np.argmin(score))
     return start, start + w
 
 

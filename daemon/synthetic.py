@@ -8,7 +8,8 @@ forward). The face deforms by three known linear modes (displacement fields, mm 
 - ``pucker``: the lips push forward and the corners come together;
 - ``smile``: the corners go out, up and back, the cheeks rise.
 
-Amplitudes are smooth speech-like signals (sums of sines with seeded frequencies and phases), the head
+Amplitudes are smooth speech-like signals (sums of sines with seeded frequencies and phases; the jaw is
+closed and the lips at rest part of the time, so the take's typical face is the neutral one), the head
 turns up to ``max_rotation_deg`` about every axis and translates, Gaussian noise is added, and occlusions
 (runs of NaN) are cut in. The first ``still`` seconds are the neutral face with the head at its reference
 pose, so the stillest-span neutral finder and the derived axes land on the truth. The headband centroid is
@@ -128,8 +129,10 @@ def _frames(
     """Noiseless world markers (n, 17, 3) and the truth arrays (R, t, amplitudes, stabilised faces)."""
     ramp = np.clip((t - still) / 0.5, 0.0, 1.0)[:, None]
     sig = _signals(t, seed, 9) * ramp
-    amps = np.stack([0.5 + 0.5 * sig[:, 0], 0.6 * sig[:, 1], 0.6 * sig[:, 2]], axis=1)
-    amps[:, 0] = np.where(t < still, 0.0, amps[:, 0] * ramp[:, 0])
+    # speech-like: the jaw is closed about half the time, lips rest between gestures
+    jaw = np.maximum(sig[:, 0], 0.0) * 1.4
+    soft = np.sign(sig[:, 1:3]) * np.maximum(np.abs(sig[:, 1:3]) - 0.3, 0.0) * 1.2
+    amps = np.concatenate([jaw[:, None], soft], axis=1)
     ang = np.radians(max_rotation_deg) * sig[:, 3:6]
     rot = _rotation(ang[:, 0], ang[:, 1], ang[:, 2])
     trans = max_translation * sig[:, 6:9]
