@@ -44,8 +44,8 @@ class Dominance:
 #: vowels and velars weak and broad, silence broad so a pause relaxes to neutral
 DEFAULT_DOMINANCE: tuple[Dominance, ...] = (
     Dominance(0.6, 8.0, 8.0),     # 0 neutral / silence
-    Dominance(2.0, 25.0, 25.0),   # 1 p b m: lips must close
-    Dominance(1.2, 22.0, 22.0),   # 2 f v: lower lip to upper teeth
+    Dominance(5.0, 25.0, 25.0),   # 1 p b m: lips must close
+    Dominance(2.5, 22.0, 22.0),   # 2 f v: lower lip to upper teeth
     Dominance(0.6, 18.0, 18.0),   # 3 T D
     Dominance(0.4, 18.0, 18.0),   # 4 t d
     Dominance(0.3, 15.0, 15.0),   # 5 k g
