@@ -133,8 +133,9 @@ class JournalWriter:
         now = time.monotonic()
         if not buf:
             self._first_pending = now
-        if frame.labels is not self._labels and frame.labels != self._labels:
-            buf += header_block(frame.labels, self.units, self.rate, self.source)
+        if frame.labels is not self._labels:
+            if frame.labels != self._labels:
+                buf += header_block(frame.labels, self.units, self.rate, self.source)
             self._labels = frame.labels
         t_source = frame.t_source
         if t_source is None:

@@ -1,0 +1,450 @@
+"""The live daemon: capture thread -> bounded queue -> worker thread (pipeline + publishers), plus control.
+
+Threads (each creates and closes the sockets it uses):
+
+- **capture** owns the driver: ``driver.read(0.05)`` in a loop, every frame appended to the raw capture
+  journal and put in the queue. It never waits for the worker: under overload the queue policy drops and
+  counts (``keep``: a large queue, a frame arriving at a full one is dropped as ``queue_full``;
+  ``drop-oldest``: a short queue whose oldest frame makes room, counted as ``dropped``). No sleeps.
+- **worker** maps labels to the model's order (:class:`~.labelmap.LabelMap`), runs
+  :meth:`Pipeline.process`, publishes (:class:`~.publish.Publishers`), swaps in a reloaded model or a
+  re-taken neutral face between frames, and publishes ``status`` about once a second.
+- **control** answers the REP socket (:mod:`.control`).
+
+``Service(config).start()`` returns once every socket is bound (or raises ``PublishError`` naming the
+endpoint); ``stop()`` ends the capture, lets the worker publish what is queued, closes the journal and
+every socket (linger 0). ``request_stop()`` only sets a flag: safe from a signal handler.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zmq
+
+from ..drivers import Driver, MarkerFrame, open_source
+from ..drivers.recordings.journal import JournalWriter
+from .config import Config
+from .control import ControlServer, NeutralRequest, ServiceCounters, status_message
+from .labelmap import LabelMap
+from .model import Model, ModelError, model_units_to_mm
+from .pipeline import Pipeline
+from .publish import Publishers
+from .sdnotify import Notifier
+
+log = logging.getLogger(__name__)
+
+READ_TIMEOUT = 0.05
+STATUS_INTERVAL = 1.0
+STALL_AFTER = 0.5
+
+
+class ServiceError(ValueError):
+    """A daemon that cannot start: no source, no model, a model that does not fit the layout."""
+
+
+class FrameQueue:
+    """The bounded hand-over between capture and worker (a deque under one condition variable)."""
+
+    def __init__(self, maxsize: int, policy: str) -> None:
+        self.maxsize = maxsize
+        self.drop_oldest = policy == "drop-oldest"
+        self._q: deque[MarkerFrame] = deque()
+        self._cond = threading.Condition()
+        self.dropped = 0
+        self.full = 0
+
+    def put(self, frame: MarkerFrame) -> None:
+        with self._cond:
+            q = self._q
+            if len(q) >= self.maxsize:
+                if self.drop_oldest:
+                    q.popleft()
+                    self.dropped += 1
+                else:
+                    self.full += 1
+                    return
+            q.append(frame)
+            self._cond.notify()
+
+    def get_all(self, timeout: float) -> list[MarkerFrame]:
+        """Every waiting frame (oldest first), waiting up to ``timeout`` for the first."""
+        with self._cond:
+            if not self._q:
+                self._cond.wait(timeout)
+            out = list(self._q)
+            self._q.clear()
+            return out
+
+    def wake(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+
+def journal_path(where: Path, now: float | None = None) -> Path:
+    """``where`` itself for a ``.vsj`` path, else ``where/capture-YYYYmmdd-HHMMSS.vsj``."""
+    if where.suffix.lower() == ".vsj":
+        return where
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(now))
+    return where / f"capture-{stamp}.vsj"
+
+
+class Service:
+    """The daemon, usable in-process.
+
+    Args:
+        config: the daemon config.
+        model: a model to use instead of loading ``config.model.path``.
+        driver: a driver to use instead of opening ``config.source.url`` (the service closes it).
+        context: ZeroMQ context (default: a private one, destroyed by :meth:`stop`).
+        notifier: sd_notify sender (default: from the environment).
+
+    Attributes:
+        endpoints: the bound endpoints after :meth:`start` (``zmq``, ``control``).
+        counters: the live counters (see :meth:`status`).
+    """
+
+    def __init__(
+        self,
+        config: Config,
+        *,
+        model: Model | None = None,
+        driver: Driver | None = None,
+        context: zmq.Context | None = None,
+        notifier: Notifier | None = None,
+    ) -> None:
+        self.config = config
+        self.model = model if model is not None else load_model(config)
+        check_model(config, self.model)
+        if driver is None:
+            if not config.source.url:
+                raise ServiceError("no source: set [source] url in the config (e.g. vicon://HOST:801)")
+            driver = open_source(config.source.url)
+        self.driver = driver
+        self._own_context = context is None
+        self.context = context or zmq.Context()
+        self.notifier = notifier or Notifier()
+        self.counters = ServiceCounters()
+        self.queue = FrameQueue(config.pipeline.queue_size, config.pipeline.overload)
+        self.endpoints: dict[str, str] = {}
+        self.journal: JournalWriter | None = None
+        self._stop = threading.Event()
+        self._capture_done = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._pending_model: tuple[Model, threading.Event] | None = None
+        self._neutral: NeutralRequest | None = None
+        self._lock = threading.Lock()
+        self._pub_stats: dict[str, int] = {}
+        self._started = False
+
+    # -- lifecycle ---------------------------------------------------------------------------------------
+    def start(self) -> Service:
+        """Bind every socket, open the journal, start the threads. Raises when something cannot start."""
+        if self._started:
+            raise RuntimeError("service already started")
+        self._started = True
+        try:
+            self._start_thread("visemespace-worker", self._worker_main)
+            if self.config.control.enabled:
+                self.control = ControlServer(self, self.config.control.endpoint, self.context)
+                self._start_thread("visemespace-control", self.control.run)
+                self.endpoints["control"] = self.control.endpoint
+            if self.config.record.enabled and self.config.record.path is not None:
+                path = journal_path(self.config.record.path)
+                self.journal = JournalWriter(path, units=self.model.units, rate=self.driver.rate,
+                                             source=self.config.source.url)
+                log.info("journal: %s", path)
+            self._start_thread("visemespace-capture", self._capture_main, wait=False)
+        except BaseException:
+            self.stop()
+            raise
+        self.counters.started = time.time()
+        self.notifier.ready(f"publishing on {self.endpoints.get('zmq', 'no zmq')}")
+        log.info("running: source %s, model %s", self.config.source.url or self.driver.url.raw,
+                 self.config.model.path or "<in-process>")
+        return self
+
+    def _start_thread(self, name: str, target: Any, wait: bool = True) -> None:
+        ready = threading.Event()
+        errors: list[BaseException] = []
+        thread = threading.Thread(target=target, args=(ready, errors), name=name, daemon=True)
+        thread.start()
+        self._threads.append(thread)
+        if wait:
+            ready.wait()
+            if errors:
+                raise errors[0]
+
+    def request_stop(self) -> None:
+        """Ask every thread to end (signal-handler safe: only sets flags)."""
+        self._stop.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait until the threads have ended; True when they have."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for t in self._threads:
+            t.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
+        return not any(t.is_alive() for t in self._threads)
+
+    def stop(self, timeout: float = 10.0) -> bool:
+        """Stop and clean up: capture ends, queued frames are published, journal and sockets closed."""
+        self.request_stop()
+        self.driver.close()
+        self.queue.wake()
+        done = self.wait(timeout)
+        if not done:
+            log.error("threads still running after %.1f s: %s", timeout,
+                      ", ".join(t.name for t in self._threads if t.is_alive()))
+        self.notifier.stopping()
+        self.notifier.close()
+        if self._own_context:
+            self.context.destroy(linger=0)
+        return done
+
+    def __enter__(self) -> Service:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- capture thread ----------------------------------------------------------------------------------
+    def _capture_main(self, ready: threading.Event, errors: list[BaseException]) -> None:
+        ready.set()
+        c = self.counters
+        driver = self.driver
+        journal = self.journal
+        queue = self.queue
+        stop = self._stop
+        last = time.monotonic()
+        stalled = False
+        said_waiting = False
+        try:
+            while not stop.is_set():
+                try:
+                    frame = driver.read(READ_TIMEOUT)
+                except Exception:  # a driver bug must not end the capture
+                    c.capture_errors += 1
+                    log.exception("driver %s raised", driver.url.raw)
+                    stop.wait(0.1)
+                    continue
+                if frame is None:
+                    if journal is not None:
+                        journal.maybe_flush()
+                    now = time.monotonic()
+                    if not stalled and now - last > STALL_AFTER:
+                        stalled = True
+                        c.stalls += 1
+                        if c.frames_in:
+                            log.warning("no frames from %s for %.1f s", driver.url.raw, now - last)
+                        elif not said_waiting:
+                            said_waiting = True
+                            why = ("connected, no frames yet" if driver.connected
+                                   else "not reachable yet; retrying with backoff")
+                            log.warning("waiting for %s (%s)", driver.url.raw, why)
+                    c.source_idle = now - last if stalled else 0.0
+                    continue
+                now = time.monotonic()
+                if stalled:
+                    gap = now - last
+                    c.last_gap_s = gap
+                    c.source_idle = 0.0
+                    stalled = False
+                    log.info("frames from %s again after a %.2f s gap", driver.url.raw, gap)
+                last = now
+                if not frame.t_recv:
+                    frame.t_recv = time.time()
+                c.frames_in += 1
+                if journal is not None:
+                    if journal.rate is None and driver.rate:
+                        journal.rate = driver.rate
+                    journal.append(frame)
+                queue.put(frame)
+        except BaseException as exc:  # pragma: no cover - reported, then the service stops
+            log.exception("capture thread failed")
+            errors.append(exc)
+            stop.set()
+        finally:
+            driver.close()
+            if journal is not None:
+                try:
+                    journal.close()
+                except OSError as exc:
+                    log.error("closing the journal failed: %s", exc)
+            self._capture_done.set()
+            self.queue.wake()
+
+    # -- worker thread -----------------------------------------------------------------------------------
+    def _worker_main(self, ready: threading.Event, errors: list[BaseException]) -> None:
+        try:
+            pubs = Publishers(self.config, self.model.fap_map.numbers, fps=self.driver.rate,
+                              context=self.context)
+        except BaseException as exc:
+            errors.append(exc)
+            ready.set()
+            return
+        if pubs.endpoint:
+            self.endpoints["zmq"] = pubs.endpoint
+        ready.set()
+        try:
+            self._work(pubs)
+        except BaseException:  # pragma: no cover - reported, then the service stops
+            log.exception("worker thread failed")
+            self._stop.set()
+        finally:
+            pubs.close()
+
+    def _work(self, pubs: Publishers) -> None:
+        c = self.counters
+        model = self.model
+        pipeline = Pipeline(model, hold_time=self.config.pipeline.hold_time)
+        labelmap = LabelMap(model.labels, model.units)
+        mm = model_units_to_mm(model)
+        lat = c.latency
+        mask = len(lat) - 1
+        next_status = time.monotonic() + STATUS_INTERVAL
+        last_t = -np.inf
+        queue = self.queue
+        process = pipeline.process
+        publish = pubs.frame
+        while True:
+            frames = queue.get_all(0.1)
+            for frame in frames:
+                pos = labelmap.apply(frame)
+                t = frame.t_source if frame.t_source is not None else frame.t_recv
+                if t < last_t:  # the source restarted its clock: forget the held head pose
+                    pipeline.reset()
+                last_t = t
+                if self._neutral is not None:
+                    self._neutral.add(pos, frame.t_recv)
+                try:
+                    res = process(pos, t)
+                except Exception:
+                    c.errors += 1
+                    if c.errors == 1 or c.errors % 1000 == 0:
+                        log.exception("pipeline failed on frame %d (%d failure(s))", frame.seq, c.errors)
+                    continue
+                t_pub = publish(frame.seq, frame.t_source, frame.t_recv, res.faps, res.pcs, res.head,
+                                res.filled, res.residual * mm)
+                lat[c.frames_out & mask] = t_pub - frame.t_recv
+                c.frames_out += 1
+                if res.filled:
+                    c.filled += 1
+                if res.head != "ok":
+                    if res.head == "held":
+                        c.head_held += 1
+                    else:
+                        c.head_lost += 1
+            # between frames: swaps requested by the control thread
+            swap = self._take_swap()
+            if swap is not None:
+                model = swap
+                pipeline = Pipeline(model, hold_time=self.config.pipeline.hold_time)
+                process = pipeline.process
+                if model.labels != labelmap.labels:
+                    labelmap = LabelMap(model.labels, model.units)
+                mm = model_units_to_mm(model)
+                pubs.set_numbers(model.fap_map.numbers)
+                self.model = model
+            now = time.monotonic()
+            c.rejected = labelmap.rejected
+            c.missing = labelmap.missing if labelmap.remaps else ()
+            if now >= next_status:
+                next_status = now + STATUS_INTERVAL
+                c.queue_dropped = queue.dropped
+                c.queue_full = queue.full
+                pub_stats = pubs.stats()
+                status = status_message(self, pub_stats)
+                with self._lock:
+                    self._pub_stats = pub_stats
+                pubs.status(status)
+                self.notifier.status(f"{status['rate_in']:.0f} frames/s in, {c.frames_out} out, "
+                                     f"source {status['source']['state']}")
+            self.notifier.watchdog(now)
+            if self._stop.is_set() and self._capture_done.is_set() and not len(queue):
+                break
+
+    def _take_swap(self) -> Model | None:
+        with self._lock:
+            pending = self._pending_model
+            self._pending_model = None
+        req = self._neutral
+        if req is not None and req.done_collecting():
+            self._neutral = None
+            new = req.finish(self.model)
+            if new is not None and pending is None:
+                return new
+        if pending is None:
+            return None
+        model, event = pending
+        event.set()
+        return model
+
+    # -- control-plane operations (called from the control thread) ---------------------------------------
+    def status(self) -> dict[str, Any]:
+        """A fresh status map (rates and latency since the last published status)."""
+        self.counters.queue_dropped = self.queue.dropped
+        self.counters.queue_full = self.queue.full
+        with self._lock:
+            pub_stats = dict(self._pub_stats)
+        return status_message(self, pub_stats, advance=False)
+
+    def reload_model(self, timeout: float = 5.0) -> Model:
+        """Load the model file again, check it and swap it in between frames (the stream goes on)."""
+        if self.config.model.path is None:
+            raise ServiceError("no [model] path in the config: nothing to reload")
+        model = load_model(self.config)
+        check_model(self.config, model)
+        done = threading.Event()
+        with self._lock:
+            self._pending_model = (model, done)
+        self.queue.wake()
+        if not done.wait(timeout):
+            raise ServiceError(f"the worker did not take the new model within {timeout:.0f} s")
+        self.counters.reloads += 1
+        log.info("model reloaded from %s", self.config.model.path)
+        return model
+
+    def retake_neutral(self, seconds: float = 1.0, timeout: float = 5.0) -> dict[str, Any]:
+        """Re-take the neutral face from the next ``seconds`` of capture; returns what changed."""
+        if not 0 < seconds <= 60:
+            raise ServiceError(f"neutral capture time must be in (0, 60] seconds, got {seconds}")
+        req = NeutralRequest(seconds)
+        self._neutral = req
+        if not req.finished.wait(seconds + timeout):
+            self._neutral = None
+            raise ServiceError(f"no usable frames within {seconds + timeout:.1f} s: is the source streaming?")
+        if req.error:
+            raise ServiceError(req.error)
+        self.counters.neutral_retakes += 1
+        return req.result
+
+
+def load_model(config: Config) -> Model:
+    if config.model.path is None:
+        raise ServiceError("no model: set [model] path in the config (train one with `visemespace train`)")
+    return Model.load(config.model.path)
+
+
+def check_model(config: Config, model: Model) -> None:
+    """``ModelError`` when ``[source] layout`` is set and the model was trained for another layout."""
+    if config.source.layout is not None:
+        from .layout import load_layout
+
+        try:
+            model.check_layout(load_layout(config.source.layout))
+        except ModelError as exc:
+            raise ModelError(f"model {config.model.path or '<in-process>'} does not fit layout "
+                             f"{config.source.layout}: {exc}") from None

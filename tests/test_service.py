@@ -1,0 +1,269 @@
+"""The live service end to end: a source -> Service -> a ZMQ subscriber; FAPs equal the offline pipeline."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from conftest import SHARED_DATA, wait_until
+
+from visemespace.daemon.client import FapFrame, StatusMessage, Subscriber
+from visemespace.daemon.config import Config, ControlConfig, PipelineConfig, RecordConfig, ZmqConfig
+from visemespace.daemon.layout import load_layout
+from visemespace.daemon.model import Model, train
+from visemespace.daemon.pipeline import Pipeline
+from visemespace.daemon.service import FrameQueue, Service, ServiceError, journal_path
+from visemespace.drivers import Driver, MarkerFrame, SourceURL
+from visemespace.drivers.recordings import Recording, load_recording
+from visemespace.drivers.recordings.journal import read_journal
+
+ROOT = Path(__file__).resolve().parent.parent
+LAYOUT = ROOT / "configs" / "layouts" / "animface.toml"
+TAKE = SHARED_DATA / "JawMoCap.csv"
+
+
+# -- shared helpers (other daemon tests import these) -------------------------------------------------------
+
+
+def animface_recording(frames: int | None = None) -> Recording:
+    if not TAKE.exists():
+        pytest.skip(f"shared data not found at {TAKE}")
+    rec = load_recording(TAKE, assume_units="cm")
+    return rec.slice(0, frames) if frames else rec
+
+
+_MODEL: list[Model] = []
+
+
+def animface_model() -> Model:
+    """A model trained once per test session on the real AnimFace jaw take."""
+    if not _MODEL:
+        _MODEL.append(train([animface_recording()], load_layout(LAYOUT))[0])
+    return _MODEL[0]
+
+
+class ListDriver(Driver):
+    """An in-test source: serves ``frames`` (positions (n, m, 3)) once ``go`` is set, as fast as asked."""
+
+    scheme = "test"
+
+    def __init__(self, labels: tuple[str, ...], positions: np.ndarray, times: np.ndarray | None = None,
+                 rate: float | None = 60.0) -> None:
+        super().__init__(SourceURL.parse("test://list"))
+        self.labels_ = tuple(labels)
+        self.labels = self.labels_
+        self.positions = positions
+        self.times = times if times is not None else np.arange(len(positions)) / (rate or 60.0)
+        self.rate = rate
+        self.go = threading.Event()
+        self.i = 0
+        self.connect_ok = True
+
+    def _connect(self) -> None:
+        if not self.connect_ok:
+            raise ConnectionRefusedError("test source down")
+
+    def _disconnect(self) -> None:
+        pass
+
+    def _receive(self, deadline: float) -> MarkerFrame | None:
+        if not self.go.is_set() or self.i >= len(self.positions):
+            self.go.wait(max(0.0, deadline - time.monotonic()))  # the source has nothing to send yet
+            if not self.go.is_set() or self.i >= len(self.positions):
+                self._closed.wait(max(0.0, deadline - time.monotonic()))
+                return None
+        i = self.i
+        self.i += 1
+        return MarkerFrame.from_positions(i, self.labels_, self.positions[i], t_source=float(self.times[i]),
+                                          t_recv=time.time())
+
+
+def make_config(**sections: Any) -> Config:
+    """Defaults on OS-picked loopback ports, with ``sections`` replaced."""
+    base: dict[str, Any] = dict(zmq=ZmqConfig(endpoint="tcp://127.0.0.1:0"),
+                                control=ControlConfig(endpoint="tcp://127.0.0.1:0"))
+    base.update(sections)
+    return Config.default("test://list", **base)
+
+
+def collect(sub: Subscriber, n: int, timeout: float = 30.0) -> list[FapFrame]:
+    out: list[FapFrame] = []
+    deadline = time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < deadline:
+        msg = sub.recv(timeout=0.5)
+        if isinstance(msg, FapFrame):
+            out.append(msg)
+    return out
+
+
+def wait_subscribed(sub: Subscriber, timeout: float = 10.0) -> StatusMessage:
+    """The first status message proves the subscription is live (PUB/SUB joins asynchronously)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        msg = sub.recv(timeout=0.2)
+        if isinstance(msg, StatusMessage):
+            return msg
+    pytest.fail("no status message: subscription never came up")
+
+
+@pytest.fixture
+def running() -> Iterator[tuple[Service, ListDriver, Recording]]:
+    rec = animface_recording(300)
+    model = animface_model()
+    driver = ListDriver(rec.labels, rec.positions, rec.times)
+    svc = Service(make_config(), model=model, driver=driver).start()
+    try:
+        yield svc, driver, rec
+    finally:
+        assert svc.stop()
+
+
+# -- tests --------------------------------------------------------------------------------------------------
+
+
+def test_live_faps_equal_the_offline_pipeline_and_no_frame_is_lost(running) -> None:
+    svc, driver, rec = running
+    model = svc.model
+    with Subscriber(svc.endpoints["zmq"]) as sub:
+        wait_subscribed(sub)
+        driver.go.set()
+        got = collect(sub, rec.n_frames)
+    assert [f.seq for f in got] == list(range(rec.n_frames))
+    offline = Pipeline(model)
+    order = rec.indices(model.labels)
+    for f, k in zip(got, range(rec.n_frames), strict=True):
+        res = offline.process(rec.positions[k][order], float(rec.times[k]))
+        assert f.faps == dict(zip(model.fap_map.numbers, res.faps.tolist(), strict=True)), f"frame {k}"
+        np.testing.assert_allclose(f.pcs, res.pcs, rtol=0, atol=0)
+        assert f.quality["head"] == res.head
+        assert f.t_source == pytest.approx(rec.times[k])
+        assert f.t_pub >= f.t_recv and f.latency >= 0
+    wait_until(lambda: svc.status()["frames_out"] == rec.n_frames, timeout=10)
+    st = svc.status()
+    assert st["frames_in"] == rec.n_frames and st["dropped"] == 0 and st["errors"] == 0
+
+
+def test_status_message_and_endpoints(running) -> None:
+    svc, driver, rec = running
+    assert svc.endpoints["zmq"].startswith("tcp://127.0.0.1:") and svc.endpoints["control"]
+    with Subscriber(svc.endpoints["zmq"]) as sub:
+        driver.go.set()
+        wait_until(lambda: svc.counters.frames_out == rec.n_frames, timeout=20)
+        # the next status carries the totals
+        deadline = time.monotonic() + 10
+        status = None
+        while time.monotonic() < deadline:
+            msg = sub.recv(timeout=0.5)
+            if isinstance(msg, StatusMessage) and msg.data["frames_out"] == rec.n_frames:
+                status = msg.data
+                break
+    assert status is not None
+    for key in ("frames_in", "frames_out", "dropped", "filled", "bad_packets", "rate_in", "rate_out",
+                "latency_ms", "source", "publish", "model"):
+        assert key in status
+    assert status["source"]["state"] in ("streaming", "waiting")
+    assert status["source"]["driver"]["frames"] == rec.n_frames
+    assert status["latency_ms"]["p50"] >= 0 or status["latency_ms"]["n"] == 0
+    assert status["model"]["faps"] == list(svc.model.fap_map.numbers)
+
+
+def test_journal_holds_every_received_frame(tmp_path: Path) -> None:
+    rec = animface_recording(120)
+    driver = ListDriver(rec.labels, rec.positions, rec.times)
+    svc = Service(make_config(record=RecordConfig(enabled=True, path=tmp_path / "caps")),
+                  model=animface_model(), driver=driver).start()
+    try:
+        driver.go.set()
+        wait_until(lambda: svc.counters.frames_out == rec.n_frames, timeout=20)
+    finally:
+        assert svc.stop()
+    files = list((tmp_path / "caps").glob("capture-*.vsj"))
+    assert len(files) == 1
+    back = read_journal(files[0])
+    assert back.labels == rec.labels and back.rate == 60.0 and back.units == "cm"
+    np.testing.assert_array_equal(back.positions, rec.positions)
+    np.testing.assert_array_equal(back.frame_numbers, np.arange(rec.n_frames))
+
+
+def test_missing_markers_in_the_source_are_nan_and_filled() -> None:
+    rec = animface_recording(60)
+    model = animface_model()
+    keep = [i for i, label in enumerate(rec.labels) if label != "Mouth_Up"]
+    labels = tuple(rec.labels[i] for i in keep)
+    driver = ListDriver(labels, rec.positions[:, keep], rec.times)
+    svc = Service(make_config(), model=model, driver=driver).start()
+    try:
+        with Subscriber(svc.endpoints["zmq"]) as sub:
+            wait_subscribed(sub)
+            driver.go.set()
+            got = collect(sub, rec.n_frames)
+        assert len(got) == rec.n_frames
+        assert all("Mouth_Up" in f.quality["filled"] for f in got)
+        assert svc.status()["missing_markers"] == ["Mouth_Up"]
+    finally:
+        svc.stop()
+
+
+def test_startup_errors_are_clear(tmp_path: Path) -> None:
+    with pytest.raises(ServiceError, match="no model"):
+        Service(Config.default("test://x"))
+    with pytest.raises(ServiceError, match="no source"):
+        Service(Config.default(), model=animface_model())
+    other = tmp_path / "other.toml"
+    other.write_text(LAYOUT.read_text().replace('"ForeHead_M", ', ""))
+    cfg = Config.default("test://x")
+    from visemespace.daemon.config import SourceConfig
+
+    cfg = Config(source=SourceConfig(url="test://x", layout=other))
+    with pytest.raises(ValueError, match="does not fit layout"):
+        Service(cfg, model=animface_model(), driver=ListDriver(("a",), np.zeros((1, 1, 3))))
+    # the ZMQ port is taken: start() fails with one line, and nothing stays running
+    first = Service(make_config(), model=animface_model(), driver=ListDriver(("a",), np.zeros((1, 1, 3))))
+    first.start()
+    try:
+        clash = make_config(zmq=ZmqConfig(endpoint=first.endpoints["zmq"]))
+        second = Service(clash, model=animface_model(), driver=ListDriver(("a",), np.zeros((1, 1, 3))))
+        with pytest.raises(OSError, match="Address already in use"):
+            second.start()
+        assert not any(t.is_alive() for t in second._threads)
+    finally:
+        first.stop()
+
+
+def test_frame_queue_policies() -> None:
+    f = MarkerFrame.from_positions(0, ("a",), np.zeros((1, 3)))
+    q = FrameQueue(2, "drop-oldest")
+    for i in range(5):
+        q.put(MarkerFrame.from_positions(i, ("a",), np.zeros((1, 3))))
+    assert [x.seq for x in q.get_all(0)] == [3, 4] and q.dropped == 3
+    k = FrameQueue(2, "keep")
+    for _ in range(5):
+        k.put(f)
+    assert len(k.get_all(0)) == 2 and k.full == 3 and k.dropped == 0
+    assert k.get_all(0.01) == []
+
+
+def test_journal_path_naming(tmp_path: Path) -> None:
+    assert journal_path(tmp_path / "x.vsj") == tmp_path / "x.vsj"
+    p = journal_path(tmp_path, now=0.0)
+    assert p.parent == tmp_path and p.name.startswith("capture-") and p.suffix == ".vsj"
+
+
+def test_drop_oldest_under_overload_counts_drops() -> None:
+    rec = animface_recording(600)
+    driver = ListDriver(rec.labels, rec.positions, rec.times)
+    cfg = make_config(pipeline=PipelineConfig(overload="drop-oldest", queue=1))
+    svc = Service(cfg, model=animface_model(), driver=driver).start()
+    try:
+        driver.go.set()
+        wait_until(lambda: svc.counters.frames_in == rec.n_frames, timeout=20)
+        wait_until(lambda: len(svc.queue) == 0, timeout=20)
+        wait_until(lambda: svc.counters.frames_out + svc.queue.dropped == rec.n_frames, timeout=20)
+    finally:
+        svc.stop()
+    assert svc.counters.frames_out + svc.queue.dropped == rec.n_frames
