@@ -258,32 +258,31 @@ def _copy_unchanged(types: frozenset[int], old: dict[int, list], new: dict[int, 
             new.pop(e, None)
 
 
+def _subject_info(payload: memoryview) -> tuple[bytes, vc.SubjectInfo]:
+    raw = bytes(payload)
+    return raw, vc.decode_subject_info(raw)
+
+
+#: decoders of the objects the driver uses; the others are kept as raw bytes (their layout is not needed)
+_DECODERS = {
+    vc.SUBJECT_INFO: _subject_info,
+    vc.FRAME_INFO: vc.decode_u32,
+    vc.HARDWARE_FRAME_INFO: vc.decode_u32,
+    vc.LABELED_RECONS: vc.decode_labeled_recons,
+    vc.UNLABELED_RECONS: vc.decode_unlabeled_recons,
+    vc.STREAM_INFO: vc.decode_stream_info,
+    vc.APPLICATION_INFO: vc.decode_application_info,
+    vc.TIMECODE: vc.decode_timecode,
+    vc.LATENCY_INFO: vc.decode_latency_info,
+    vc.FRAME_RATE_INFO: vc.decode_frame_rate_info,
+    vc.OBJECT_QUALITY: vc.decode_object_quality,
+    vc.SUBJECT_HEALTH: vc.decode_subject_health,
+}
+
+
 def _decode(enum: int, payload: memoryview) -> object:
-    """Decode the objects the driver uses; keep the others as raw bytes (their layout is not needed)."""
-    if enum == vc.SUBJECT_INFO:
-        raw = bytes(payload)
-        return raw, vc.decode_subject_info(raw)
-    if enum == vc.FRAME_INFO or enum == vc.HARDWARE_FRAME_INFO:
-        return vc.decode_u32(payload)
-    if enum == vc.LABELED_RECONS:
-        return vc.decode_labeled_recons(payload)
-    if enum == vc.UNLABELED_RECONS:
-        return vc.decode_unlabeled_recons(payload)
-    if enum == vc.STREAM_INFO:
-        return vc.decode_stream_info(payload)
-    if enum == vc.APPLICATION_INFO:
-        return vc.decode_application_info(payload)
-    if enum == vc.TIMECODE:
-        return vc.decode_timecode(payload)
-    if enum == vc.LATENCY_INFO:
-        return vc.decode_latency_info(payload)
-    if enum == vc.FRAME_RATE_INFO:
-        return vc.decode_frame_rate_info(payload)
-    if enum == vc.OBJECT_QUALITY:
-        return vc.decode_object_quality(payload)
-    if enum == vc.SUBJECT_HEALTH:
-        return vc.decode_subject_health(payload)
-    return bytes(payload)
+    decoder = _DECODERS.get(enum)
+    return decoder(payload) if decoder is not None else bytes(payload)
 
 
 class ViconDriver(Driver):

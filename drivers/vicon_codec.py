@@ -279,7 +279,9 @@ def encode_u32(value: int) -> bytes:
 
 
 def decode_u32(payload: bytes | memoryview) -> int:
-    return _Cursor(payload).u32()
+    if len(payload) < 4:
+        raise CodecError(f"payload too short: need 4 bytes, got {len(payload)}")
+    return int(U32.unpack_from(payload)[0])
 
 
 def encode_ping(ping_id: int) -> bytes:
