@@ -60,25 +60,30 @@ class SerialDecodeError(ValueError):
 def cobs_encode(data: bytes) -> bytes:
     """Consistent Overhead Byte Stuffing: ``data`` without any 0x00 byte (the delimiter is not added)."""
     out = bytearray()
-    for chunk in data.split(b"\x00"):
+    chunks = data.split(b"\x00")
+    last = len(chunks) - 1
+    for k, chunk in enumerate(chunks):
+        full = False
         while len(chunk) >= 254:
             out.append(0xFF)
             out += chunk[:254]
             chunk = chunk[254:]
-        out.append(len(chunk) + 1)
-        out += chunk
+            full = True
+        if chunk or not (full and k == last):  # canonical: no empty block after a final full one
+            out.append(len(chunk) + 1)
+            out += chunk
     return bytes(out)
 
 
 def cobs_decode(data: bytes) -> bytes:
     """Inverse of :func:`cobs_encode`; ``SerialDecodeError`` on a zero byte or a block overrunning the end."""
+    if b"\x00" in data:
+        raise SerialDecodeError("COBS data contains a zero byte")
     out = bytearray()
     i = 0
     n = len(data)
     while i < n:
         code = data[i]
-        if code == 0:
-            raise SerialDecodeError("COBS data contains a zero byte")
         j = i + code
         if j > n:
             raise SerialDecodeError("COBS block overruns the message")
