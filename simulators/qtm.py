@@ -145,6 +145,7 @@ class QTMSimulator:
         self._lock = threading.Lock()
         self._clients: list[_Client] = []
         self._latest: tuple[int, float, np.ndarray] | None = None
+        self._has_frame = threading.Event()  # set once the running measurement published a frame
         self._measuring = False
         self._state = Event.CONNECTED
         self._run_stop = threading.Event()
@@ -227,6 +228,7 @@ class QTMSimulator:
             self._measuring = True
             self._state = event
             self._run_stop = threading.Event()
+            self._has_frame.clear()
         self._broadcast(encode_event(event))
         self._wake.set()
         return True
@@ -272,6 +274,7 @@ class QTMSimulator:
         with self._lock:
             self._latest = (seq, t_source, positions)
             clients = [c for c in self._clients if c.streaming]
+        self._has_frame.set()
         cache: dict[tuple[ComponentType, ...], bytes] = {}
         for client in clients:
             client.counter += 1
@@ -415,6 +418,8 @@ class QTMSimulator:
         components = self._components(client, args)
         if components is None:
             return
+        if self._measuring:  # a measurement that just started has a first frame within one period
+            self._has_frame.wait(timeout=max(1.0, 2.0 / self.rate))
         latest = self._latest
         if latest is None or not self._measuring:
             client.send(encode_no_more_data())

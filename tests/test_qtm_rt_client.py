@@ -19,7 +19,7 @@ TIMEOUT = 5.0
 
 @pytest.fixture
 def jaw(animface) -> Recording:
-    rec = load_recording(animface / "JawMoCap.csv").slice(0, 600)  # cm, 10 s at 60 Hz
+    rec = load_recording(animface / "JawMoCap.csv")  # cm, 26.5 s at 60 Hz: no end, no loop during a test
     pos = rec.positions.copy()
     pos[:, 7] = np.nan  # one marker never seen
     return Recording(rec.labels, pos, rec.rate, "cm")
@@ -27,7 +27,7 @@ def jaw(animface) -> Recording:
 
 @pytest.fixture
 def sim(jaw):
-    with QTMSimulator(jaw, options=ReplayOptions(speed=2.0)) as server:
+    with QTMSimulator(jaw, options=ReplayOptions(speed=1.0)) as server:
         yield server
 
 
@@ -56,7 +56,7 @@ def test_session_with_the_official_client(sim, jaw):
             assert root.tag == "QTM_Parameters_Ver_1.25"
             assert tuple(n.text for n in root.findall("The_3D/Label/Name")) == jaw.labels
             general = ET.fromstring(await conn.get_parameters(["general"]))
-            assert float(general.findtext("General/Frequency")) == 60.0
+            assert general.findtext("General/Frequency") == "60"
 
             packet = await conn.get_current_frame(["3d"])
             info, markers = packet.get_3d_markers()
