@@ -27,7 +27,8 @@ queue = 65536
 
 A section that is absent takes its defaults: ZMQ and control on their default endpoints, no OSC, no
 ``.fap`` file, no journal. Every section but ``[source]`` and ``[model]`` has ``enabled = true|false``.
-Relative paths are relative to the folder of the config file.
+Relative paths (including the path of a ``file://`` source URL) are relative to the folder of the config
+file.
 """
 
 from __future__ import annotations
@@ -226,6 +227,17 @@ def _section(name: str, where: str, table: Any, base: Path) -> Any:
     return cls(**values)
 
 
+def resolve_file_url(url: str, base: Path) -> str:
+    """A ``file://`` URL with a relative path made absolute against ``base`` (other URLs unchanged)."""
+    if not url.lower().startswith("file://"):
+        return url
+    rest = url[len("file://") :]
+    path, sep, query = rest.partition("?")
+    if not path or Path(path).is_absolute():
+        return url
+    return f"file://{(base / path).as_posix()}{sep}{query}"
+
+
 def parse_config(data: Mapping[str, Any], base: Path, path: Path | None = None) -> Config:
     """Build a :class:`Config` from a parsed TOML mapping; relative paths resolve against ``base``."""
     _check_keys("config", data, ["source", "model", "publish", "control", "record", "pipeline"])
@@ -241,6 +253,8 @@ def parse_config(data: Mapping[str, Any], base: Path, path: Path | None = None) 
         if name in publish:
             sections[name] = _section(name, f"publish.{name}", publish[name], base)
     cfg = Config(path=path, **sections)
+    if cfg.source.url:
+        cfg = replace(cfg, source=replace(cfg.source, url=resolve_file_url(cfg.source.url, base)))
     validate(cfg)
     return cfg
 

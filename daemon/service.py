@@ -145,6 +145,7 @@ class Service:
         self._lock = threading.Lock()
         self._pub_stats: dict[str, int] = {}
         self._started = False
+        self.failure: str | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------------------
     def start(self) -> Service:
@@ -275,6 +276,7 @@ class Service:
         except BaseException as exc:  # pragma: no cover - reported, then the service stops
             log.exception("capture thread failed")
             errors.append(exc)
+            self.failure = f"capture thread failed: {exc!r}"
             stop.set()
         finally:
             driver.close()
@@ -300,8 +302,9 @@ class Service:
         ready.set()
         try:
             self._work(pubs)
-        except BaseException:  # pragma: no cover - reported, then the service stops
+        except BaseException as exc:  # pragma: no cover - reported, then the service stops
             log.exception("worker thread failed")
+            self.failure = f"worker thread failed: {exc!r}"
             self._stop.set()
         finally:
             pubs.close()

@@ -136,3 +136,12 @@ def test_shipped_configs_load(name: str) -> None:
         pytest.skip(f"{path} not written yet")
     cfg = load_config(path)
     assert cfg.source.url.split(":", 1)[0] == ("file" if name == "demo" else name)
+
+
+def test_relative_file_url_resolves_against_the_config(tmp_path: Path) -> None:
+    cfg = load_config(_write(tmp_path, '[source]\nurl = "file://takes/a.csv?speed=2&loop=1"\n'))
+    assert cfg.source.url == f"file://{(tmp_path.resolve() / 'takes/a.csv').as_posix()}?speed=2&loop=1"
+    cfg = load_config(_write(tmp_path, '[source]\nurl = "file:///abs/a.csv"\n'))
+    assert cfg.source.url == "file:///abs/a.csv"
+    cfg = load_config(_write(tmp_path, '[source]\nurl = "qtm://10.0.0.1"\n'))
+    assert cfg.source.url == "qtm://10.0.0.1"
