@@ -280,6 +280,49 @@ class TrainReport:
 CHUNK = 65536
 
 
+class StreamingTrainer:
+    """The training pass over frames, a chunk at a time: stabilise, drop unusable frames, accumulate.
+
+    Memory is one chunk plus the D x D accumulator, whatever the number of frames.
+
+    Args:
+        n_head: head markers (first in each frame); n_face: face markers (after them).
+        head_neutral: (n_head, 3) neutral head markers in MPEG-4 axes.
+    """
+
+    def __init__(self, n_head: int, n_face: int, head_neutral: np.ndarray) -> None:
+        from .pca import CovarianceAccumulator
+
+        self.n_head = n_head
+        self.head_neutral = np.asarray(head_neutral, dtype=np.float64)
+        self.acc = CovarianceAccumulator(3 * n_face)
+        self.frames = self.used = self.head_bad = self.gaps = 0
+        self._rms_sum, self._rms_n, self.rms_max = 0.0, 0, 0.0
+
+    def add(self, positions: np.ndarray) -> None:
+        """Add frames: (n, n_head + n_face, 3) raw positions in model marker order (NaN = missing)."""
+        from .stabilise import stabilise_batch
+
+        nh = self.n_head
+        face, rms, ok = stabilise_batch(positions[:, :nh], positions[:, nh:], self.head_neutral)
+        d = face.reshape(face.shape[0], -1)
+        good = ok & np.isfinite(d).all(axis=1)
+        self.acc.add(d[good])
+        self.frames += positions.shape[0]
+        self.head_bad += int((~ok).sum())
+        self.gaps += int((ok & ~good).sum())
+        self.used += int(good.sum())
+        if ok.any():
+            self._rms_sum += float(rms[ok].sum())
+            self._rms_n += int(ok.sum())
+            self.rms_max = max(self.rms_max, float(rms[ok].max()))
+
+    @property
+    def rms_mean(self) -> float:
+        """Mean head-fit RMS over the frames with a head fit (layout units)."""
+        return self._rms_sum / self._rms_n if self._rms_n else float("nan")
+
+
 def _neutral_pose(
     rec: Recording, hidx: np.ndarray, fidx: np.ndarray, layout: Layout, span: tuple[float, float] | None
 ) -> tuple[np.ndarray, np.ndarray, tuple[float, float], bool]:
@@ -327,7 +370,7 @@ def train(
         ModelError / ValueError subclasses with a message naming what is wrong.
     """
     from .fap import build_fap_map, compute_fapu
-    from .pca import CovarianceAccumulator, fit_space
+    from .pca import fit_space
     from .stabilise import axes_from_layout, axes_from_neutral, is_degenerate, stabilise_batch
 
     if not recordings:
@@ -359,27 +402,14 @@ def train(
 
     neutral_face = robust_average(stab[ok], tuple(layout.face_labels))
 
-    acc = CovarianceAccumulator(3 * nf)
+    trainer = StreamingTrainer(nh, nf, head_neutral)
     total = sum(r.n_frames for r in recs)
-    done = used = head_bad = gaps = 0
-    rms_sum, rms_n, rms_max = 0.0, 0, 0.0
     for rec, ix in zip(recs, idx, strict=True):
         for s in range(0, rec.n_frames, CHUNK):
-            pos = rec.positions[s : s + CHUNK][:, ix]
-            face, rms, ok = stabilise_batch(pos[:, :nh], pos[:, nh:], head_neutral)
-            head_bad += int((~ok).sum())
-            d = face.reshape(face.shape[0], -1)
-            good = ok & np.isfinite(d).all(axis=1)
-            gaps += int((ok & ~good).sum())
-            acc.add(d[good])
-            used += int(good.sum())
-            if ok.any():
-                rms_sum += float(rms[ok].sum())
-                rms_n += int(ok.sum())
-                rms_max = max(rms_max, float(rms[ok].max()))
-            done += pos.shape[0]
+            trainer.add(rec.positions[s : s + CHUNK][:, ix])
             if progress is not None:
-                progress(done, total)
+                progress(trainer.frames, total)
+    acc, used = trainer.acc, trainer.used
     if used < 2:
         raise ModelError(
             f"only {used} of {total} frames have every marker and a usable head pose: cannot train"
@@ -406,13 +436,13 @@ def train(
     report = TrainReport(
         frames_total=total,
         frames_used=used,
-        frames_head_bad=head_bad,
-        frames_face_gaps=gaps,
+        frames_head_bad=trainer.head_bad,
+        frames_face_gaps=trainer.gaps,
         eigenvalues=full,
         total_variance=space.total_variance,
         k=space.k,
-        head_rms_mean_mm=(rms_sum / rms_n) * mm if rms_n else float("nan"),
-        head_rms_max_mm=rms_max * mm,
+        head_rms_mean_mm=trainer.rms_mean * mm,
+        head_rms_max_mm=trainer.rms_max * mm,
         neutral_span=(first.name or "recording 1", span[0], span[1]),
         neutral_auto=auto,
         axes_source=axes_source,

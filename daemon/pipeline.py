@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .model import Model, ModelError
-from .stabilise import fit_rigid
+from .stabilise import centre_target, fit_rigid, fit_rigid_centred
 
 
 @dataclass(slots=True)
@@ -69,6 +69,7 @@ class Pipeline:
         self._nf = model.n_face
         self._nl = len(model.labels)
         self._dst = model.head_neutral.tolist()
+        self._dc, (self._bx, self._by, self._bz), self._gb = centre_target(self._dst)
         self._T = np.ascontiguousarray(sp.components)
         self._mu = sp.mean
         self._A = model.fap_map.A
@@ -110,13 +111,11 @@ class Pipeline:
         res = self._result
         nh = self._nh
         head = positions[:nh].tolist()
-        src = []
-        dst = []
-        for i, p in enumerate(head):
-            if p[0] == p[0] and p[1] == p[1] and p[2] == p[2]:
-                src.append(p)
-                dst.append(self._dst[i])
-        fit = fit_rigid(src, dst) if len(src) >= 3 else None
+        fit = fit_rigid_centred(head, self._dc, self._bx, self._by, self._bz, self._gb)
+        if fit is None:  # a head marker is missing (NaN), or the set is degenerate
+            keep = [i for i, p in enumerate(head) if p[0] == p[0] and p[1] == p[1] and p[2] == p[2]]
+            if 3 <= len(keep) < nh:
+                fit = fit_rigid([head[i] for i in keep], [self._dst[i] for i in keep])
         g = self._g
         if fit is not None:
             r, tr, rms = fit

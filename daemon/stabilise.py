@@ -32,6 +32,19 @@ class StabiliseError(ValueError):
     """Head markers that cannot define a head pose, or axes that cannot be built."""
 
 
+def centre_target(
+    dst: Sequence[Sequence[float]],
+) -> tuple[list[list[float]], tuple[float, float, float], float]:
+    """Target points prepared for :func:`fit_rigid_centred`: (centred points, centroid, sum of squares)."""
+    m = len(dst)
+    bx = sum(p[0] for p in dst) / m
+    by = sum(p[1] for p in dst) / m
+    bz = sum(p[2] for p in dst) / m
+    dc = [[p[0] - bx, p[1] - by, p[2] - bz] for p in dst]
+    gb = sum(u * u + v * v + w * w for u, v, w in dc)
+    return dc, (bx, by, bz), gb
+
+
 def fit_rigid(
     src: Sequence[Sequence[float]], dst: Sequence[Sequence[float]]
 ) -> tuple[tuple[float, ...], tuple[float, float, float], float] | None:
@@ -42,36 +55,38 @@ def fit_rigid(
         dst: the m matching target points.
     Returns:
         ``(R, t, rms)`` with ``R`` 9 floats row-major, ``t`` 3 floats, ``rms`` the fit's RMS distance, so
-        ``R @ src_i + t ~ dst_i``; or None when ``src`` is degenerate (fewer than 3, coincident, collinear).
+        ``R @ src_i + t ~ dst_i``; or None when ``src`` is degenerate (fewer than 3, coincident, collinear)
+        or holds NaN.
+    """
+    if len(src) < 3 or len(src) != len(dst):
+        return None
+    dc, (bx, by, bz), gb = centre_target(dst)
+    return fit_rigid_centred(src, dc, bx, by, bz, gb)
+
+
+def fit_rigid_centred(
+    src: Sequence[Sequence[float]],
+    dc: Sequence[Sequence[float]],
+    bx: float,
+    by: float,
+    bz: float,
+    gb: float,
+) -> tuple[tuple[float, ...], tuple[float, float, float], float] | None:
+    """:func:`fit_rigid` with the target already centred (``dc``, centroid ``b``, ``gb`` = sum |dc_i|^2).
+
+    One pass over the points: because the centred targets sum to zero, the correlation matrix is
+    ``sum a_i dc_i^T`` without centring ``a``; the scatter of ``a`` is corrected by its centroid.
     """
     m = len(src)
     if m < 3:
         return None
-    ax = ay = az = bx = by = bz = 0.0
-    for (x, y, z), (u, v, w) in zip(src, dst, strict=True):
+    ax = ay = az = 0.0
+    sxx = sxy = sxz = syx = syy = syz = szx = szy = szz = 0.0
+    pxx = pxy = pxz = pyy = pyz = pzz = 0.0
+    for (x, y, z), (u, v, w) in zip(src, dc):  # noqa: B905 (lengths checked by the callers)
         ax += x
         ay += y
         az += z
-        bx += u
-        by += v
-        bz += w
-    inv = 1.0 / m
-    ax *= inv
-    ay *= inv
-    az *= inv
-    bx *= inv
-    by *= inv
-    bz *= inv
-    sxx = sxy = sxz = syx = syy = syz = szx = szy = szz = 0.0
-    pxx = pxy = pxz = pyy = pyz = pzz = 0.0
-    gb = 0.0
-    for (x, y, z), (u, v, w) in zip(src, dst, strict=True):
-        x -= ax
-        y -= ay
-        z -= az
-        u -= bx
-        v -= by
-        w -= bz
         sxx += x * u
         sxy += x * v
         sxz += x * w
@@ -87,7 +102,16 @@ def fit_rigid(
         pyy += y * y
         pyz += y * z
         pzz += z * z
-        gb += u * u + v * v + w * w
+    inv = 1.0 / m
+    ax *= inv
+    ay *= inv
+    az *= inv
+    pxx -= m * ax * ax
+    pyy -= m * ay * ay
+    pzz -= m * az * az
+    pxy -= m * ax * ay
+    pxz -= m * ax * az
+    pyz -= m * ay * az
     ga = pxx + pyy + pzz
     i2 = pxx * pyy - pxy * pxy + pxx * pzz - pxz * pxz + pyy * pzz - pyz * pyz
     if not ga > 1e-300 or not i2 > DEGENERATE_TOL * ga * ga:
