@@ -185,8 +185,8 @@ def parse_lab(text: str, *, source: str = "<string>") -> tuple[Segment, ...]:
             raise LabelError(f"{source}:{no}: expected 'start end label', got {line!r}")
         rows.append((parts[0], parts[1], parts[2]))
     seconds = any("." in a or "." in b or "e" in (a + b).lower() for a, b, _ in rows)
-    scale = 1.0 if seconds else 1e-7  # HTK integer times are 100 ns units
-    return check_segments(_rows(rows, scale, source), source)
+    divisor = 1.0 if seconds else 1e7  # HTK integer times are 100 ns units
+    return check_segments(_rows(rows, divisor, source), source)
 
 
 def parse_phn(text: str, *, sample_rate: float = 16000.0, source: str = "<string>") -> tuple[Segment, ...]:
@@ -194,14 +194,14 @@ def parse_phn(text: str, *, sample_rate: float = 16000.0, source: str = "<string
     rows = [tuple(ln.split()[:3]) for ln in text.splitlines() if ln.strip()]
     if any(len(r) < 3 for r in rows):
         raise LabelError(f"{source}: expected 'start_sample end_sample label' lines")
-    return check_segments(_rows(rows, 1.0 / sample_rate, source), source)  # type: ignore[arg-type]
+    return check_segments(_rows(rows, sample_rate, source), source)  # type: ignore[arg-type]
 
 
-def _rows(rows: Sequence[tuple[str, str, str]], scale: float, source: str) -> list[Segment]:
+def _rows(rows: Sequence[tuple[str, str, str]], divisor: float, source: str) -> list[Segment]:
     out = []
     for i, (a, b, label) in enumerate(rows, start=1):
         try:
-            out.append(Segment(float(a) * scale, float(b) * scale, label))
+            out.append(Segment(float(a) / divisor, float(b) / divisor, label))
         except ValueError as exc:
             raise LabelError(f"{source}: row {i}: times {a!r} {b!r} are not numbers") from exc
     return out
