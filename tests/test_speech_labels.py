@@ -134,7 +134,8 @@ def test_lab_htk_units_and_seconds() -> None:
 
 
 def test_lab_esps_xlabel() -> None:
-    text = "signal x\ntype 0\ncolor 121\nfont -misc\n#\n    0.100000 121 sil\n    0.250000 121 b\n    0.600000 121 aa\n"
+    text = ("signal x\ntype 0\ncolor 121\nfont -misc\n#\n"
+            "    0.100000 121 sil\n    0.250000 121 b\n    0.600000 121 aa\n")
     segs = parse_lab(text)
     assert [(round(s.start, 3), round(s.end, 3), s.phoneme) for s in segs] == [
         (0.0, 0.1, "sil"), (0.1, 0.25, "b"), (0.25, 0.6, "aa")]  # fmt: skip

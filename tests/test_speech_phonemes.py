@@ -1,4 +1,4 @@
-"""Phoneme -> MPEG-4 viseme tables: every alphabet reaches every viseme, known mappings, unknown -> neutral."""
+"""Phoneme -> MPEG-4 viseme tables: every alphabet reaches every viseme, known mappings, unknowns."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Transition math: key-frames hit at the centres, continuity bounds, dominance behaviour, the spline baseline."""
+"""Transition math: key-frames hit at the centres, continuity bounds, dominance, the spline baseline."""
 
 from __future__ import annotations
 
@@ -49,7 +49,8 @@ def test_smooth_has_zero_velocity_at_key_frames_and_is_smoother_than_linear() ->
     centres, keys = _sequence(3)
     eps = 1e-7
     for c in centres[1:-1]:
-        v = (smooth(np.array([c + eps]), centres, keys) - smooth(np.array([c - eps]), centres, keys)) / (2 * eps)
+        ahead, behind = smooth(np.array([c + eps]), centres, keys), smooth(np.array([c - eps]), centres, keys)
+        v = (ahead - behind) / (2 * eps)
         assert np.abs(v).max() < 1e-3
     t = frame_times(centres[-1], 200.0)
     lin = linear(t, centres, keys)
