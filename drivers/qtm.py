@@ -334,7 +334,8 @@ class QTMDriver(Driver):
             self.measuring = True
         positions = xyz.astype(np.float64)
         valid = np.isfinite(positions).all(axis=1)
-        positions[~valid] = np.nan
+        if not valid.all():
+            positions[~valid] = np.nan  # a marker with any bad coordinate is a gap
         t_source = packet.timestamp_us * 1e-6
         return MarkerFrame(packet.frame_number, t_source, time.time(), labels, positions, np.asarray(valid))
 
