@@ -85,7 +85,7 @@ def take() -> tuple[Model, Recording, tuple[Segment, ...], np.ndarray]:
     return model, rec, segs, truth
 
 
-def test_extracted_key_frames_match_the_true_visemes(take) -> None:  # type: ignore[no-untyped-def]
+def test_extracted_key_frames_match_the_true_visemes(take) -> None:
     model, rec, segs, truth = take
     times, pcs = recording_coordinates(model, rec)
     keys = extract_keyframes(pcs, times, segs, PhonemeMapper("sampa"))
@@ -97,7 +97,7 @@ def test_extracted_key_frames_match_the_true_visemes(take) -> None:  # type: ign
     assert np.all(keys.spread[keys.counts > 1] < 0.5)  # head-fit noise of 3 noisy headband markers
 
 
-def test_extraction_with_a_wrong_window_is_measurably_worse(take) -> None:  # type: ignore[no-untyped-def]
+def test_extraction_with_a_wrong_window_is_measurably_worse(take) -> None:
     model, rec, segs, truth = take
     times, pcs = recording_coordinates(model, rec)
     shifted = tuple(Segment(s.start + 0.6 * s.duration, s.end + 0.6 * s.duration, s.phoneme) for s in segs)
@@ -105,7 +105,7 @@ def test_extraction_with_a_wrong_window_is_measurably_worse(take) -> None:  # ty
     assert np.abs(model.faces(keys.keys) - truth).max() > 1.0  # misaligned labels catch the transitions
 
 
-def test_visemes_extract_and_show_commands(take, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+def test_visemes_extract_and_show_commands(take, tmp_path: Path, capsys) -> None:
     model, rec, segs, truth = take
     mpath, rpath, lpath = tmp_path / "m.npz", tmp_path / "take.csv", tmp_path / "take_labels.csv"
     model.save(mpath)
@@ -127,7 +127,7 @@ def test_visemes_extract_and_show_commands(take, tmp_path: Path, capsys) -> None
                  "--model", str(mpath)]) == 2
 
 
-def test_default_key_frames_on_the_synthetic_face(take) -> None:  # type: ignore[no-untyped-def]
+def test_default_key_frames_on_the_synthetic_face(take) -> None:
     model = take[0]
     keys = default_keyframes(model)
     f = model.faces(keys.keys)
@@ -141,7 +141,7 @@ def test_default_key_frames_on_the_synthetic_face(take) -> None:  # type: ignore
     assert protrusion[14] > protrusion[0] + 1.0 and protrusion[14] > protrusion[12]   # U protrudes
 
 
-def test_model_keeps_key_frames_and_fills_missing_ones(take, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+def test_model_keeps_key_frames_and_fills_missing_ones(take, tmp_path: Path) -> None:
     model = take[0]
     k = model.space.k
     assert from_extras(model.extras, k) is None

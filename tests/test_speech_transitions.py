@@ -29,13 +29,13 @@ def _sequence(seed: int, s: int = 8, k: int = 4) -> tuple[np.ndarray, np.ndarray
 
 
 @pytest.mark.parametrize("fn", [linear, smooth, catmull_rom])
-def test_hits_every_key_frame_at_its_centre(fn) -> None:  # type: ignore[no-untyped-def]
+def test_hits_every_key_frame_at_its_centre(fn) -> None:
     centres, keys = _sequence(1)
     np.testing.assert_allclose(fn(centres, centres, keys), keys, atol=1e-12)
 
 
 @pytest.mark.parametrize(("fn", "slope"), [(linear, 1.0), (smooth, 1.5)])
-def test_frame_steps_bounded_by_key_spacing(fn, slope: float) -> None:  # type: ignore[no-untyped-def]
+def test_frame_steps_bounded_by_key_spacing(fn, slope: float) -> None:
     centres, keys = _sequence(2)
     rate = 100.0
     t = frame_times(centres[-1] + 0.2, rate)
