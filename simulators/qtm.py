@@ -1,12 +1,9 @@
 """A QTM RT server (TCP, little-endian) that replays a recording as Qualisys Track Manager would stream it.
 
-It speaks enough of the protocol for the ``qtm://`` driver and for the official ``qtm-rt`` Python client:
-the exact greeting, one reply per command in order, ``Version`` (refusing versions newer than
-``max_version`` with "Version NOT supported"), ``QTMVersion``, ``ByteOrder``, ``GetState`` (answered with an
-Event packet), ``GetParameters`` (XML with General and The_3D), ``GetCurrentFrame``, ``StreamFrames``
-(AllFrames / Frequency:n / FrequencyDivisor:n; no reply, the frames are the answer), ``StreamFrames Stop``
-(no reply), and the control commands ``TakeControl``, ``ReleaseControl``, ``New``, ``Close``, ``Start``,
-``Stop``, ``Trig``, ``Event``. See ``docs/protocol-qtm.md`` for every reply.
+It speaks enough of the protocol for the ``qtm://`` driver and the official ``qtm-rt`` client: the exact
+greeting, one reply per command in order, version negotiation up to ``max_version``, GetState answered
+with an Event, GetParameters (General, The_3D), GetCurrentFrame, StreamFrames (no reply: the frames are the
+answer) and the control commands. ``docs/protocol-qtm.md`` lists every command and reply.
 
 The replay runs as QTM's "measurement": it starts with the simulator (event RTfromFileStarted, again at each
 loop), ``Stop``/``Close`` end it (RTfromFileStopped / CaptureStopped, then NoMoreData to streaming clients),
@@ -21,7 +18,6 @@ import contextlib
 import logging
 import socket
 import threading
-from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
@@ -61,7 +57,11 @@ _FIXED_REPLIES = {
     "releasecontrol": "You are now a regular client",
     "event": "Event set",
 }
-FrameSource = Callable[[threading.Event], Iterable[Any]]
+#: what GetParameters accepts (qtm-rt's list); only General and The_3D have content here
+PARAMETER_NAMES = frozenset(
+    ("all", "general", "3d", "6d", "analog", "force", "gazevector", "eyetracker", "image", "skeleton",
+     "skeleton:global", "calibration")
+)
 
 
 class _Client:
@@ -109,8 +109,6 @@ class QTMSimulator:
         options: replay speed, loop and faults.
         subject: QTM has no subjects; must be None.
         max_version: newest protocol version accepted (older clients' versions down to 1.8 are accepted).
-        frames: a frame source ``frames(stop_event) -> iterable`` of objects with ``seq``, ``t_source``,
-            ``positions`` (mm) and :class:`Disconnect` markers; default ``Replay(recording, options).frames``.
         autostart: start the measurement with the server (else wait for ``Start`` / ``New``).
     """
 
@@ -123,7 +121,6 @@ class QTMSimulator:
         options: ReplayOptions | None = None,
         subject: str | None = None,
         max_version: str = VERSIONS[0],
-        frames: FrameSource | None = None,
         autostart: bool = True,
     ) -> None:
         if subject is not None:
@@ -137,7 +134,6 @@ class QTMSimulator:
         self.max_version = max_version
         self.host = host
         self._want_port = port
-        self._frames = frames or (lambda stop: Replay(self.recording, self.options).frames(stop))
         self._autostart = autostart
         fn = self.recording.frame_numbers
         self._fn0 = int(fn[0]) if len(fn) else 0
@@ -256,7 +252,7 @@ class QTMSimulator:
             if run_stop.is_set():
                 continue
             last_pass = 0
-            for item in self._frames(run_stop):
+            for item in Replay(self.recording, self.options).frames(run_stop):
                 if run_stop.is_set():
                     break
                 if isinstance(item, Disconnect):
@@ -389,9 +385,7 @@ class QTMSimulator:
         client.send(encode_event(self._state))
 
     def _cmd_getparameters(self, client: _Client, args: list[str]) -> None:
-        known = {"all", "general", "3d", "6d", "analog", "force", "gazevector", "eyetracker", "image",
-                 "skeleton", "skeleton:global", "calibration"}
-        bad = [a for a in args if a not in known]
+        bad = [a for a in args if a not in PARAMETER_NAMES]
         if not args or bad:
             client.send(encode_error(f"Parse error: unknown parameter(s) {' '.join(bad) or '(none)'}"))
             return
