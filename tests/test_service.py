@@ -53,7 +53,7 @@ class ListDriver(Driver):
     scheme = "test"
 
     def __init__(self, labels: tuple[str, ...], positions: np.ndarray, times: np.ndarray | None = None,
-                 rate: float | None = 60.0) -> None:
+                 rate: float | None = 60.0, pace: float | None = None) -> None:
         super().__init__(SourceURL.parse("test://list"))
         self.labels_ = tuple(labels)
         self.labels = self.labels_
@@ -63,6 +63,8 @@ class ListDriver(Driver):
         self.go = threading.Event()
         self.i = 0
         self.connect_ok = True
+        self.pace = pace  # frames per second to serve at (None: as fast as read() is called)
+        self.t0: float | None = None
 
     def _connect(self) -> None:
         if not self.connect_ok:
@@ -78,6 +80,14 @@ class ListDriver(Driver):
                 self._closed.wait(max(0.0, deadline - time.monotonic()))
                 return None
         i = self.i
+        if self.pace:
+            if self.t0 is None:
+                self.t0 = time.monotonic()
+            due = self.t0 + i / self.pace
+            if due > deadline:
+                self._closed.wait(max(0.0, deadline - time.monotonic()))
+                return None
+            self._closed.wait(max(0.0, due - time.monotonic()))  # the simulated device's frame clock
         self.i += 1
         return MarkerFrame.from_positions(i, self.labels_, self.positions[i], t_source=float(self.times[i]),
                                           t_recv=time.time())
