@@ -33,11 +33,12 @@ from visemespace.simulators.replay import Faults, ReplayOptions
 @pytest.fixture
 def jaw(animface) -> Recording:
     """300 frames of the real jaw take (cm) with a few gaps punched in."""
-    rec = load_recording(animface / "JawMoCap.csv").slice(0, 300)  # the file is in cm (see its README)
+    rec = load_recording(animface / "JawMoCap.csv", assume_units="cm").slice(0, 300)  # cm: see its README
     pos = rec.positions.copy()
     pos[40:60, 5] = np.nan  # a marker occluded for 20 frames
     pos[100, :3] = np.nan
-    return Recording(rec.labels, pos, rec.rate, "cm", name="jaw-gaps")
+    assert rec.units == "cm"
+    return Recording(rec.labels, pos, rec.rate, rec.units, name="jaw-gaps")
 
 
 def _read(driver, n: int, timeout: float = 10.0) -> list[MarkerFrame]:

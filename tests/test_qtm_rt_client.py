@@ -19,10 +19,11 @@ TIMEOUT = 5.0
 
 @pytest.fixture
 def jaw(animface) -> Recording:
-    rec = load_recording(animface / "JawMoCap.csv")  # cm, 26.5 s at 60 Hz: no end, no loop during a test
+    # 26.5 s at 60 Hz: the take neither ends nor loops during a test
+    rec = load_recording(animface / "JawMoCap.csv", assume_units="cm")
     pos = rec.positions.copy()
     pos[:, 7] = np.nan  # one marker never seen
-    return Recording(rec.labels, pos, rec.rate, "cm")
+    return Recording(rec.labels, pos, rec.rate, rec.units)
 
 
 @pytest.fixture
@@ -32,6 +33,7 @@ def sim(jaw):
 
 
 def _mm(jaw: Recording, frame: int) -> np.ndarray:
+    assert jaw.units == "cm"
     return (jaw.positions[frame] * 10.0).astype(np.float32)
 
 
