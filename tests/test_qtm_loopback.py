@@ -18,11 +18,14 @@ from visemespace.drivers.qtm import QTMDriver
 from visemespace.drivers.qtm_codec import (
     GREETING,
     ComponentType,
+    Event,
     PacketReader,
     build_parameters_xml,
     encode_command,
     encode_error,
+    encode_event,
     encode_frame,
+    encode_no_more_data,
     encode_xml,
 )
 from visemespace.drivers.recordings import Recording, load_recording
@@ -155,6 +158,18 @@ def test_reconnects_three_times_on_the_same_port(jaw):
         sim.stop()
 
 
+def test_loop_sends_rt_from_file_started_and_frame_numbers_continue(jaw):
+    with QTMSimulator(jaw.slice(0, 20), options=ReplayOptions(speed=4, loop=True)) as sim:
+        d = open_source(f"qtm://127.0.0.1:{sim.port}")
+        try:
+            frames = _read(d, 45)
+            assert [f.seq for f in frames] == list(range(frames[0].seq, frames[0].seq + 45))
+            assert d.last_event == Event.RT_FROM_FILE_STARTED  # the driver connected after the start: a loop
+            np.testing.assert_array_equal(frames[-1].positions, frames[-21].positions)
+        finally:
+            d.close()
+
+
 def test_disconnect_fault_is_survived(jaw):
     opts = ReplayOptions(speed=4, loop=True, faults=Faults(disconnect_every=0.5))
     with QTMSimulator(jaw, options=opts) as sim:
@@ -170,11 +185,14 @@ def test_disconnect_fault_is_survived(jaw):
 class ScriptedServer:
     """Accepts one connection at a time and answers the handshake, then sends ``after`` bytes."""
 
-    def __init__(self, after: list[bytes], greeting: bytes = encode_command(GREETING)) -> None:
+    def __init__(
+        self, after: list[bytes], greeting: bytes = encode_command(GREETING), then: list[bytes] | None = None
+    ) -> None:
         self.listener = socket.create_server(("127.0.0.1", 0))
         self.port = self.listener.getsockname()[1]
-        self.after, self.greeting = after, greeting
+        self.after, self.greeting, self.then = after, greeting, then
         self.connections = 0
+        self.commands: list[str] = []
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
@@ -197,7 +215,9 @@ class ScriptedServer:
             if not data:
                 return
             for _, payload in reader.data_received(data):
-                text = payload.rstrip(b"\0").decode().lower()
+                text = payload.rstrip(b"\0").decode()
+                self.commands.append(text)
+                text = text.lower()
                 answered += 1
                 if text.startswith("version"):
                     conn.sendall(encode_command("Version set to 1.25"))
@@ -205,6 +225,16 @@ class ScriptedServer:
                     conn.sendall(encode_xml(build_parameters_xml("1.25", frequency=100, labels=("a", "b"))))
         for chunk in self.after:
             conn.sendall(chunk)
+        if self.then is not None:  # wait for one more command, then send the rest
+            packets: list[tuple[int, bytes]] = []
+            while not packets:
+                data = conn.recv(4096)
+                if not data:
+                    return
+                packets = reader.data_received(data)
+            self.commands += [p.rstrip(b"\0").decode() for _, p in packets]
+            for chunk in self.then:
+                conn.sendall(chunk)
         while conn.recv(4096):
             pass
 
@@ -224,6 +254,20 @@ def test_malformed_packets_are_counted_and_dropped():
         [frame] = _read(d, 1)
         assert frame.seq == 7 and frame.labels == ("a", "b") and d.rate == 100.0
         assert d.stats.bad_packets == 1 and d.stats.dropped == 1 and d.last_event == 0x63
+    finally:
+        d.close()
+        server.close()
+
+
+def test_no_more_data_then_capture_started_asks_for_the_stream_again():
+    frame = encode_frame(9, 0.09, np.ones((2, 3)), [ComponentType.C3D])
+    server = ScriptedServer([encode_no_more_data(), encode_event(Event.CAPTURE_STARTED)], then=[frame])
+    d = open_source(f"qtm://127.0.0.1:{server.port}")
+    try:
+        [got] = _read(d, 1)
+        assert got.seq == 9 and d.no_more_data == 1 and d.measuring
+        stream = "StreamFrames AllFrames 3D"
+        assert server.commands == ["Version 1.25", "GetParameters General 3D", stream, stream]
     finally:
         d.close()
         server.close()
