@@ -307,3 +307,32 @@ def test_fuzz_driver_counts_every_rejected_packet(fed_driver, ptype, payload):
             pass
     except BlockingIOError:
         pass
+
+
+GOOD_XML = build_parameters_xml("1.25", frequency=60, labels=("a", "b", "c"))
+
+
+@given(
+    text=st.one_of(
+        st.text(max_size=200),
+        st.lists(st.tuples(st.integers(0, len(GOOD_XML) - 1), st.characters()), min_size=1, max_size=4).map(
+            lambda fs: "".join(dict(fs).get(i, c) for i, c in enumerate(GOOD_XML))
+        ),
+    )
+)
+def test_fuzz_parameters_raise_only_protocol_errors(text):
+    try:
+        p = parse_parameters(text)
+    except QTMProtocolError:
+        return
+    assert p.frequency is None or p.frequency > 0
+    assert p.labels is None or all(isinstance(x, str) for x in p.labels)
+
+
+@given(payload=st.binary(max_size=40))
+def test_fuzz_string_and_event_payloads(payload):
+    assert isinstance(decode_string(payload), str)
+    try:
+        assert decode_event(payload) == payload[0]
+    except QTMProtocolError:
+        assert len(payload) != 1
