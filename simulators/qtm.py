@@ -142,6 +142,8 @@ class QTMSimulator:
         self._clients: list[_Client] = []
         self._latest: tuple[int, float, np.ndarray] | None = None
         self._has_frame = threading.Event()  # set once the running measurement published a frame
+        #: set when the recording played to its end by itself (not by a client's Stop); cleared by a start
+        self.finished = threading.Event()
         self._measuring = False
         self._state = Event.CONNECTED
         self._run_stop = threading.Event()
@@ -225,6 +227,7 @@ class QTMSimulator:
             self._state = event
             self._run_stop = threading.Event()
             self._has_frame.clear()
+            self.finished.clear()
         self._broadcast(encode_event(event))
         self._wake.set()
         return True
@@ -265,6 +268,7 @@ class QTMSimulator:
                 self._publish(int(item.seq), float(item.t_source), item.positions)
             if not run_stop.is_set():  # the recording ended by itself
                 self.stop_measurement(Event.RT_FROM_FILE_STOPPED)
+                self.finished.set()
 
     def _publish(self, seq: int, t_source: float, positions: np.ndarray) -> None:
         with self._lock:

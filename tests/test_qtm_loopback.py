@@ -74,7 +74,7 @@ def test_every_frame_from_the_start_after_no_more_data(jaw):
         driver.open()
         assert driver.labels == jaw.labels and driver.rate == 60.0 and driver.version == "1.25"
         wait_until(lambda: driver.read(0.05) is None and driver.no_more_data >= 1)
-        assert not driver.measuring and driver.connected
+        assert not driver.measuring and driver.connected and not sim.finished.is_set()
         assert sim.start_measurement()
         frames = _read(driver, jaw.n_frames)
         assert [f.seq for f in frames] == list(range(jaw.n_frames))
@@ -84,7 +84,7 @@ def test_every_frame_from_the_start_after_no_more_data(jaw):
         assert driver.stats.bad_packets == 0 and driver.stats.gaps == 0 and driver.stats.reconnects == 0
         # the recording ended: NoMoreData again, connection kept
         wait_until(lambda: driver.read(0.05) is None and driver.no_more_data >= 2)
-        assert driver.connected
+        assert driver.connected and sim.finished.is_set() and not sim.measuring
     finally:
         driver.close()
         sim.stop()

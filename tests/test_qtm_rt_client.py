@@ -103,7 +103,7 @@ def test_control_commands_and_events(sim):
             assert await conn.new() == b"Already connected"
             assert await conn.stop() == b"Stopping measurement"
             assert await next_event() == QRTEvent.EventRTfromFileStopped
-            assert not sim.measuring
+            assert not sim.measuring and not sim.finished.is_set()  # stopped by a client, not ended
             assert await conn.close() == b"No connection to close"
             assert await conn.start(rtfromfile=True) == b"Starting RT from file"
             assert await next_event() == QRTEvent.EventRTfromFileStarted
