@@ -42,7 +42,11 @@ def add_output_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("labels", help="phoneme labels: .TextGrid, .lab, .phn or CSV start,end,phoneme")
+    parser.add_argument("labels", nargs="?", help="phoneme labels: .TextGrid, .lab, .phn or CSV")
+    parser.add_argument("--live", metavar="URL",
+                        help="instead of LABELS: take phoneme events live from osc://HOST:PORT, "
+                             "zmq+pull://HOST:PORT or zmq+sub://HOST:PORT and publish (see docs/speech.md)")
+    parser.add_argument("--delay", type=float, default=0.1, help="--live: render this far behind, s (0.1)")
     parser.add_argument("--alphabet", default="auto", help="auto, arpabet, sampa, espeak, mrpa or ipa")
     parser.add_argument("--tier", help="TextGrid tier name or number (default: the phone tier)")
     add_output_arguments(parser)
@@ -122,9 +126,38 @@ def run(args: argparse.Namespace) -> int:
     from ..speech.phonemes import PhonemeMapper
 
     model = Model.load(args.model)
+    if args.live:
+        if args.labels:
+            raise UsageError("give either LABELS or --live URL, not both")
+        return run_live_command(args, model)
+    if not args.labels:
+        raise UsageError("give a LABELS file, or --live URL for live phoneme events")
     segments = load_labels(args.labels, tier=args.tier)
     mapper = PhonemeMapper(args.alphabet)
     render(args, model, segments, mapper=mapper, name=Path(args.labels).stem)
     if mapper.unknown:
         print("unknown phonemes (shown as neutral): " + ", ".join(sorted(mapper.unknown)), file=sys.stderr)
+    return 0
+
+
+def run_live_command(args: argparse.Namespace, model: Any) -> int:
+    """``animate --live URL``: publish until Ctrl-C."""
+    from ..config import Config, load_config
+    from ..publish import Publishers
+    from ..speech.live import PhonemeReceiver, run_live
+
+    config = load_config(args.config) if args.config else Config()
+    pubs = Publishers(config, model.fap_map.numbers, fps=args.rate)
+
+    def ready(receiver: PhonemeReceiver) -> None:
+        print(f"listening for phonemes on {receiver.scheme}://{receiver.host}:{receiver.port}; publishing "
+              f"on {pubs.endpoint or 'the configured outputs'} at {args.rate:g} fps (Ctrl-C stops)",
+              file=sys.stderr)
+
+    try:
+        sent = run_live(model, args.live, pubs, rate=args.rate, method=args.method, alphabet=args.alphabet,
+                        delay=args.delay, on_ready=ready)
+    finally:
+        pubs.close()
+    print(f"published {sent} frames", file=sys.stderr)
     return 0

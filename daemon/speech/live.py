@@ -1,0 +1,341 @@
+"""Live phoneme source: phoneme events over OSC or ZeroMQ drive the animation in real time.
+
+A TTS engine (or anything that knows what is being said) sends one event per phoneme; the animator renders
+frames at a fixed rate through the model's key-frames and publishes them with the daemon's publishers
+(``quality.head = "synthetic"``), so a renderer subscribed to the normal FAP stream lip-syncs.
+
+Messages (one phoneme each):
+
+- **OSC** (UDP): address ``/visemespace/phoneme``, type tags ``,sff`` (``,sii``/``,sdd`` accepted):
+  phoneme name, start in seconds, duration in seconds. Bundles are unpacked. ``/visemespace/reset`` (no
+  arguments) forgets every pending phoneme.
+- **ZeroMQ**: a msgpack map ``{"phoneme": str, "start": float, "duration": float}``, or an array of such
+  maps (a whole utterance at once); on a PULL socket the animator binds (``zmq+pull://HOST:PORT``) or a SUB
+  socket it connects (``zmq+sub://HOST:PORT``, every topic; a multipart message's last frame is the payload).
+
+Times: a ``start`` of 1e9 or more is absolute host time (``time.time()`` seconds, same host or synchronised
+clocks; over OSC send it as a ``d`` double: a float32 ``f`` keeps only ~2 minutes of precision at today's
+Unix times, and a start more than 30 s from the host clock is dropped). A smaller ``start`` is on the
+sender's own utterance clock: the first event after the animator was idle (nothing pending) fixes the
+offset so that this event starts when it arrives; later events keep that offset. Phoneme names are read
+with the animator's alphabet (default ``auto``). A malformed message (wrong address or types, duration not
+in (0, 10] s, start not finite, bad msgpack) is counted in ``bad`` and dropped; the first of each kind is
+logged.
+
+Frames are rendered ``delay`` seconds (default 0.1) behind the clock so events that arrive just in time
+still shape the frames around them (anticipatory coarticulation needs the next phoneme). Silences are added
+in gaps longer than ``gap`` (0.25 s) and after the last phoneme, so the face relaxes to neutral.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from .keyframes import VisemeKeys, model_keyframes
+from .labels import Segment
+from .phonemes import PhonemeMapper
+from .transitions import trajectory
+
+log = logging.getLogger(__name__)
+
+OSC_PHONEME = "/visemespace/phoneme"
+OSC_RESET = "/visemespace/reset"
+ABSOLUTE = 1e9
+MAX_DURATION = 10.0
+MAX_SKEW = 30.0  # seconds an absolute start may lie from the host clock
+SCHEMES = ("osc", "zmq+pull", "zmq+sub")
+
+
+class LiveError(ValueError):
+    """A bad live-source URL or option."""
+
+
+@dataclass(frozen=True)
+class PhonemeEvent:
+    """One phoneme: name, start (sender clock or absolute, s), duration (s). ``reset`` clears the queue."""
+
+    phoneme: str
+    start: float
+    duration: float
+    reset: bool = False
+
+
+def _event(phoneme: Any, start: Any, duration: Any) -> PhonemeEvent | None:
+    if not isinstance(phoneme, str) or not phoneme.strip():
+        return None
+    if isinstance(start, bool) or isinstance(duration, bool):
+        return None
+    if not isinstance(start, int | float) or not isinstance(duration, int | float):
+        return None
+    if not math.isfinite(start) or not 0.0 < duration <= MAX_DURATION:
+        return None
+    return PhonemeEvent(phoneme.strip(), float(start), float(duration))
+
+
+def decode_osc(data: bytes) -> tuple[list[PhonemeEvent], int]:
+    """Events in one OSC datagram (message or bundle), and how many messages were malformed."""
+    from pythonosc.osc_packet import OscPacket, ParseError
+
+    try:
+        packet = OscPacket(data)
+    except (ParseError, ValueError, IndexError, TypeError):
+        return [], 1
+    events: list[PhonemeEvent] = []
+    bad = 0
+    for timed in packet.messages:
+        msg = timed.message
+        if msg.address == OSC_RESET:
+            events.append(PhonemeEvent("", 0.0, 0.0, reset=True))
+            continue
+        args = list(msg.params)
+        ev = _event(*args) if msg.address == OSC_PHONEME and len(args) == 3 else None
+        if ev is None:
+            bad += 1
+        else:
+            events.append(ev)
+    return events, bad
+
+
+def decode_msgpack(data: bytes) -> tuple[list[PhonemeEvent], int]:
+    """Events in one msgpack payload (a map or an array of maps), and how many items were malformed."""
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError):
+        return [], 1
+    items = obj if isinstance(obj, list) else [obj]
+    events, bad = [], 0
+    for item in items:
+        ev = _event(item.get("phoneme"), item.get("start"), item.get("duration")) if isinstance(item, dict) \
+            else None
+        if ev is None:
+            bad += 1
+        else:
+            events.append(ev)
+    return events, bad
+
+
+def with_rests(segments: Sequence[Segment], gap: float = 0.25, rest: float = 0.3) -> list[Segment]:
+    """``segments`` (sorted) with silence ``_`` inserted into gaps longer than ``gap`` and after the end."""
+    out: list[Segment] = []
+    for s in segments:
+        if out and s.start - out[-1].end > gap:
+            out.append(Segment(out[-1].end, s.start, "_"))
+        out.append(s)
+    if out:
+        out.append(Segment(out[-1].end, out[-1].end + rest, "_"))
+    return out
+
+
+class LiveAnimator:
+    """Turns a growing set of timed phonemes into one frame at a time (pure given the clock values).
+
+    Args:
+        model: the trained model. keys: key-frames (default: the model's). method: transition method.
+        alphabet: phoneme alphabet of the events. gap, rest: silences (see :func:`with_rests`).
+        keep: seconds of past phonemes kept for the transitions.
+    """
+
+    def __init__(self, model: Any, *, keys: VisemeKeys | None = None, method: str = "dominance",
+                 alphabet: str = "auto", gap: float = 0.25, rest: float = 0.3, keep: float = 1.0) -> None:
+        self.model = model
+        self.keys = (keys or model_keyframes(model)).keys
+        self.method = method
+        self.mapper = PhonemeMapper(alphabet)
+        self.gap, self.rest, self.keep = gap, rest, keep
+        self.segments: list[Segment] = []  # host time
+        self.offset: float | None = None
+        self.received = 0
+        self.rejected = 0
+        self._neutral = self.keys[0].copy()
+
+    def add(self, event: PhonemeEvent, t_recv: float) -> bool:
+        """Queue ``event`` received at host time ``t_recv`` (seconds, same clock as :meth:`frame`).
+
+        Returns False (and counts it in ``rejected``) for an absolute start more than ``MAX_SKEW`` seconds
+        from ``t_recv``: a clock problem, or an absolute time sent as OSC float32 (which keeps only about
+        two minutes of precision at today's Unix times: send ``d`` doubles, or relative times).
+        """
+        if event.reset:
+            self.segments.clear()
+            self.offset = None
+            return True
+        if event.start >= ABSOLUTE:
+            if abs(event.start - t_recv) > MAX_SKEW:
+                self.rejected += 1
+                if self.rejected == 1:
+                    log.warning("phoneme %r starts %.1f s away from the host clock: dropped (absolute times "
+                                "must be doubles on the host's clock)", event.phoneme, event.start - t_recv)
+                return False
+            start = event.start
+        else:
+            idle = not self.segments or self.segments[-1].end < t_recv
+            if self.offset is None or idle:
+                self.offset = t_recv - event.start
+            start = event.start + self.offset
+        seg = Segment(start, start + event.duration, event.phoneme)
+        self.received += 1
+        if not self.segments or start >= self.segments[-1].start:
+            self.segments.append(seg)
+        else:
+            self.segments.append(seg)
+            self.segments.sort(key=lambda s: s.start)
+        return True
+
+    def frame(self, t: float) -> np.ndarray:
+        """Viseme-space coordinates (K,) at host time ``t``."""
+        horizon = t - self.keep
+        while len(self.segments) > 1 and self.segments[1].end < horizon:
+            self.segments.pop(0)
+        if not self.segments or self.segments[-1].end + self.rest + self.keep < t \
+                or self.segments[0].start > t + self.keep:
+            return self._neutral.copy()
+        segs = with_rests(self.segments, self.gap, self.rest)
+        segs.insert(0, Segment(segs[0].start - self.rest, segs[0].start, "_"))
+        centres = np.array([s.centre for s in segs])
+        visemes = [self.mapper.viseme(s.phoneme) for s in segs]
+        out: np.ndarray = trajectory(self.method, np.array([t]), centres, visemes, self.keys)[0]
+        return out
+
+
+class PhonemeReceiver:
+    """Receives phoneme events on a URL in its own thread and hands them to ``sink(event, t_recv)``.
+
+    URLs: ``osc://HOST:PORT`` (UDP bind), ``zmq+pull://HOST:PORT`` (bind), ``zmq+sub://HOST:PORT`` (connect).
+    Port 0 binds a free port; :attr:`port` holds the bound one once :attr:`ready` is set.
+    """
+
+    def __init__(self, url: str, sink: Callable[[PhonemeEvent, float], None]) -> None:
+        scheme, _, rest = url.partition("://")
+        host, _, port = rest.rpartition(":")
+        if scheme not in SCHEMES or not host or not port.isdigit():
+            raise LiveError(f"bad live phoneme source {url!r}: expected osc://HOST:PORT, "
+                            "zmq+pull://HOST:PORT or zmq+sub://HOST:PORT")
+        self.scheme, self.host, self.port = scheme, host, int(port)
+        self.sink = sink
+        self.bad = 0
+        self.events = 0
+        self.ready = threading.Event()
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"phonemes-{scheme}", daemon=True)
+        self._warned: set[str] = set()
+
+    def start(self) -> None:
+        self._thread.start()
+        self.ready.wait(5.0)
+        if self.error is not None:
+            raise self.error
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+
+    def _deliver(self, events: list[PhonemeEvent], bad: int, what: str) -> None:
+        now = time.time()
+        for ev in events:
+            self.events += 1
+            self.sink(ev, now)
+        if bad:
+            self.bad += bad
+            if what not in self._warned:
+                self._warned.add(what)
+                log.warning("dropped a malformed phoneme %s message (counted; later ones quietly)", what)
+
+    def _run(self) -> None:
+        try:
+            if self.scheme == "osc":
+                self._run_osc()
+            else:
+                self._run_zmq()
+        except BaseException as exc:  # reported to start(), or logged when it happens later
+            self.error = exc
+            self.ready.set()
+            if not isinstance(exc, OSError):
+                log.exception("phoneme receiver failed")
+
+    def _run_osc(self) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind((self.host, self.port))
+            self.port = sock.getsockname()[1]
+            sock.settimeout(0.1)
+            self.ready.set()
+            while not self._stop.is_set():
+                try:
+                    data = sock.recv(65536)
+                except TimeoutError:
+                    continue
+                self._deliver(*decode_osc(data), "OSC")
+        finally:
+            sock.close()
+
+    def _run_zmq(self) -> None:
+        import zmq
+
+        ctx: zmq.Context = zmq.Context.instance()
+        kind = zmq.PULL if self.scheme == "zmq+pull" else zmq.SUB
+        sock = ctx.socket(kind)
+        sock.setsockopt(zmq.LINGER, 0)
+        try:
+            endpoint = f"tcp://{self.host}:{self.port or '*'}"
+            if kind == zmq.PULL:
+                sock.bind(endpoint)
+                self.port = int(sock.getsockopt_string(zmq.LAST_ENDPOINT).rsplit(":", 1)[1])
+            else:
+                sock.setsockopt(zmq.SUBSCRIBE, b"")
+                sock.connect(endpoint)
+            self.ready.set()
+            poller = zmq.Poller()
+            poller.register(sock, zmq.POLLIN)
+            while not self._stop.is_set():
+                if not poller.poll(100):
+                    continue
+                frames = sock.recv_multipart()
+                self._deliver(*decode_msgpack(frames[-1]), "msgpack")
+        finally:
+            sock.close(0)
+
+
+def run_live(model: Any, url: str, publishers: Any, *, rate: float = 25.0, method: str = "dominance",
+             alphabet: str = "auto", delay: float = 0.1, stop: threading.Event | None = None,
+             on_ready: Callable[[PhonemeReceiver], None] | None = None) -> int:
+    """Receive phonemes on ``url`` and publish a frame every 1/``rate`` s until ``stop``; returns frames sent.
+
+    The receiver thread only queues events; this thread renders and publishes (it owns the publishers).
+    """
+    stop = stop or threading.Event()
+    animator = LiveAnimator(model, method=method, alphabet=alphabet)
+    inbox: deque[tuple[PhonemeEvent, float]] = deque()
+    receiver = PhonemeReceiver(url, lambda ev, t: inbox.append((ev, t)))
+    receiver.start()
+    if on_ready is not None:
+        on_ready(receiver)
+    sent = 0
+    t0 = time.monotonic()
+    try:
+        while not stop.is_set():
+            while inbox:
+                animator.add(*inbox.popleft())
+            now = time.time()
+            pcs = animator.frame(now - delay)
+            faps = model.fap_map(pcs)
+            publishers.frame(sent, now - delay, now, faps, pcs, "synthetic", (), 0.0)
+            sent += 1
+            wait = t0 + sent / rate - time.monotonic()
+            if wait > 0:
+                stop.wait(wait)
+    finally:
+        receiver.stop()
+    log.info("live: %d frames, %d phonemes, %d bad messages", sent, receiver.events, receiver.bad)
+    return sent
