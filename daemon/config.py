@@ -4,6 +4,7 @@
 [source]                 # where marker frames come from
 url = "vicon://192.168.1.10:801?subject=face"
 layout = "layouts/facial-sing.toml"     # optional: checked against the model at start
+units = "mm"                            # optional: what the source sends (default: the model's units)
 [model]
 path = "models/face.npz"
 [publish.zmq]            # ZeroMQ PUB, topics "fap" and "status"
@@ -54,10 +55,12 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class SourceConfig:
-    """``[source]``: the source URL and, optionally, the marker layout checked against the model."""
+    """``[source]``: the source URL; optionally the marker layout checked against the model, and the units
+    the source delivers (``mm``, ``cm``, ``m``; empty: the model's units, i.e. no conversion)."""
 
     url: str = ""
     layout: Path | None = None
+    units: str = ""
 
 
 @dataclass(frozen=True)
@@ -261,6 +264,8 @@ def parse_config(data: Mapping[str, Any], base: Path, path: Path | None = None) 
 
 def validate(cfg: Config) -> None:
     """Check values beyond their types; ``ConfigError`` for the first problem."""
+    if cfg.source.units not in ("", "mm", "cm", "m"):
+        raise ConfigError(f"source.units must be mm, cm or m, got {cfg.source.units!r}")
     if cfg.pipeline.overload not in OVERLOAD_POLICIES:
         raise ConfigError(
             f"pipeline.overload must be one of {', '.join(OVERLOAD_POLICIES)}, got {cfg.pipeline.overload!r}"

@@ -58,16 +58,15 @@ class ServiceCounters:
     filled: int = 0
     head_held: int = 0
     head_lost: int = 0
-    rejected: int = 0
     errors: int = 0
     capture_errors: int = 0
     stalls: int = 0
+    interruptions: int = 0
     last_gap_s: float = 0.0
     source_idle: float = 0.0
     reloads: int = 0
     neutral_retakes: int = 0
     started: float = 0.0
-    missing: tuple[str, ...] = ()
     latency: np.ndarray = field(default_factory=lambda: np.zeros(LATENCY_RING))
     _prev: tuple[float, int, int, int] = (0.0, 0, 0, 0)  # monotonic time, frames in, out, latency mark
 
@@ -101,6 +100,7 @@ def status_message(service: Service, publish_stats: dict[str, int], advance: boo
         state = "streaming"
     model = service.model
     journal = service.journal
+    lm = service.labelmap
     return {
         "v": 1,
         "t": time.time(),
@@ -114,8 +114,8 @@ def status_message(service: Service, publish_stats: dict[str, int], advance: boo
         "filled": c.filled,
         "head_held": c.head_held,
         "head_lost": c.head_lost,
-        "rejected_markers": c.rejected,
-        "missing_markers": list(c.missing),
+        "rejected_markers": lm.rejected if lm else 0,
+        "missing_markers": list(lm.missing) if lm and lm.remaps else [],
         "errors": c.errors + c.capture_errors,
         "bad_packets": drv.stats.bad_packets,
         "rate_in": rate_in,
@@ -128,6 +128,7 @@ def status_message(service: Service, publish_stats: dict[str, int], advance: boo
             "rate": drv.rate,
             "idle_s": c.source_idle,
             "stalls": c.stalls,
+            "interruptions": c.interruptions,
             "last_gap_s": c.last_gap_s,
             "driver": drv.stats.as_dict(),
         },

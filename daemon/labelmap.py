@@ -5,7 +5,8 @@ A source names its markers its own way and in its own order; the pipeline wants 
 driver hands out the same tuple object frame after frame, so the check is an identity test) it builds the
 index arrays once; per frame it is one fancy-index copy, plus two cheap checks that turn invalid and absurd
 coordinates into NaN (the pipeline then fills or holds them). Model markers the source does not send stay
-NaN and are reported once per label tuple.
+NaN and are reported once per label tuple. With ``source_units`` different from the model's, positions are
+scaled on the way (one more numpy call).
 """
 
 from __future__ import annotations
@@ -35,13 +36,16 @@ class LabelMap:
         remaps: how many distinct label tuples were seen.
     """
 
-    def __init__(self, labels: Sequence[str], units: str = "mm") -> None:
+    def __init__(self, labels: Sequence[str], units: str = "mm", source_units: str = "") -> None:
         self.labels = tuple(labels)
         self.limit = ABSURD_METRES * 1000.0 / UNIT_MM[units]
+        #: source units -> model units factor (1.0: none)
+        self.scale = UNIT_MM[source_units] / UNIT_MM[units] if source_units else 1.0
         self._out = np.full((len(self.labels), 3), np.nan)
         self._src_labels: tuple[str, ...] | None = None
         self._src = np.zeros(0, dtype=np.intp)
         self._dst = np.zeros(0, dtype=np.intp)
+        self._tmp = np.zeros((0, 3))
         self.missing: tuple[str, ...] = self.labels
         self.rejected = 0
         self.remaps = 0
@@ -53,6 +57,7 @@ class LabelMap:
         self._dst = np.array([p[1] for p in pairs], dtype=np.intp)
         self.missing = tuple(label for label in self.labels if label not in where)
         self._out[:] = np.nan
+        self._tmp = np.zeros((len(pairs), 3))
         self._src_labels = labels
         self.remaps += 1
         if self.missing:
@@ -77,7 +82,11 @@ class LabelMap:
         out = self._out
         dst = self._dst
         src = self._src
-        out[dst] = frame.positions[src]
+        if self.scale != 1.0:
+            np.multiply(frame.positions[src], self.scale, out=self._tmp)
+            out[dst] = self._tmp
+        else:
+            out[dst] = frame.positions[src]
         valid = frame.valid[src]
         if not valid.all():
             out[dst[~valid]] = np.nan

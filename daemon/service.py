@@ -137,6 +137,7 @@ class Service:
         self.queue = FrameQueue(config.pipeline.queue_size, config.pipeline.overload)
         self.endpoints: dict[str, str] = {}
         self.journal: JournalWriter | None = None
+        self.labelmap: LabelMap | None = None  # the worker's (read-only elsewhere)
         self._stop = threading.Event()
         self._capture_done = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -161,7 +162,8 @@ class Service:
                 self.endpoints["control"] = self.control.endpoint
             if self.config.record.enabled and self.config.record.path is not None:
                 path = journal_path(self.config.record.path)
-                self.journal = JournalWriter(path, units=self.model.units, rate=self.driver.rate,
+                self.journal = JournalWriter(path, units=self.config.source.units or self.model.units,
+                                             rate=self.driver.rate,
                                              source=self.config.source.url)
                 log.info("journal: %s", path)
             self._start_thread("visemespace-capture", self._capture_main, wait=False)
@@ -232,6 +234,7 @@ class Service:
         last = time.monotonic()
         stalled = False
         said_waiting = False
+        reconnects = driver.stats.reconnects
         try:
             while not stop.is_set():
                 try:
@@ -258,12 +261,15 @@ class Service:
                     c.source_idle = now - last if stalled else 0.0
                     continue
                 now = time.monotonic()
-                if stalled:
+                if stalled or driver.stats.reconnects != reconnects:
                     gap = now - last
+                    reconnects = driver.stats.reconnects
+                    c.interruptions += 1
                     c.last_gap_s = gap
                     c.source_idle = 0.0
                     stalled = False
-                    log.info("frames from %s again after a %.2f s gap", driver.url.raw, gap)
+                    if c.frames_in:
+                        log.info("frames from %s again after a %.2f s gap", driver.url.raw, gap)
                 last = now
                 if not frame.t_recv:
                     frame.t_recv = time.time()
@@ -313,7 +319,8 @@ class Service:
         c = self.counters
         model = self.model
         pipeline = Pipeline(model, hold_time=self.config.pipeline.hold_time)
-        labelmap = LabelMap(model.labels, model.units)
+        src_units = self.config.source.units
+        labelmap = self.labelmap = LabelMap(model.labels, model.units, src_units)
         mm = model_units_to_mm(model)
         lat = c.latency
         mask = len(lat) - 1
@@ -356,14 +363,14 @@ class Service:
                 model = swap
                 pipeline = Pipeline(model, hold_time=self.config.pipeline.hold_time)
                 process = pipeline.process
-                if model.labels != labelmap.labels:
-                    labelmap = LabelMap(model.labels, model.units)
+                if model.labels != labelmap.labels or model.units != self.model.units:
+                    rejected = labelmap.rejected
+                    labelmap = self.labelmap = LabelMap(model.labels, model.units, src_units)
+                    labelmap.rejected = rejected
                 mm = model_units_to_mm(model)
                 pubs.set_numbers(model.fap_map.numbers)
                 self.model = model
             now = time.monotonic()
-            c.rejected = labelmap.rejected
-            c.missing = labelmap.missing if labelmap.remaps else ()
             if now >= next_status:
                 next_status = now + STATUS_INTERVAL
                 c.queue_dropped = queue.dropped
