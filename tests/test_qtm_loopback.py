@@ -33,6 +33,13 @@ from visemespace.simulators.qtm import QTMSimulator
 from visemespace.simulators.replay import Faults, ReplayOptions
 
 
+@pytest.fixture(autouse=True)
+def no_leftover_threads():
+    """Every simulator thread ends by the end of its test."""
+    yield
+    wait_until(lambda: not [t for t in threading.enumerate() if t.name.startswith("qtm-sim")])
+
+
 @pytest.fixture
 def jaw(animface) -> Recording:
     """300 frames of the real jaw take (cm) with a few gaps punched in."""

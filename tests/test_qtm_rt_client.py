@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import threading
 import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
 import qtm_rt
+from conftest import wait_until
 from qtm_rt.packet import QRTEvent
 
 from visemespace.drivers.recordings import Recording, load_recording
@@ -15,6 +17,13 @@ from visemespace.simulators.qtm import QTM_VERSION_TEXT, QTMSimulator
 from visemespace.simulators.replay import ReplayOptions
 
 TIMEOUT = 5.0
+
+
+@pytest.fixture(autouse=True)
+def no_leftover_threads():
+    """Every simulator thread ends by the end of its test."""
+    yield
+    wait_until(lambda: not [t for t in threading.enumerate() if t.name.startswith("qtm-sim")])
 
 
 @pytest.fixture
