@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -83,8 +86,10 @@ def test_round_trip_every_mode(mode: str, sim_factory: Callable[..., ViconSimula
         assert driver.stats.bad_packets == 0 and driver.subjects == ("Face",)
         seqs = [f.seq for f in frames]
         assert seqs == sorted(seqs)
-        if mode != "pull":  # push and prefetch deliver every frame once
+        if mode == "push":  # every frame, once, in order
             assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+        if mode == "prefetch":  # a new frame each time (a late request may skip some, never repeats)
+            assert len(set(seqs)) == len(seqs)
         if seqs[0] < 20:  # the gap came through as a gap (not on a machine so slow it connected late)
             assert any(not f.valid[1] and np.isnan(f.positions[1]).all() for f in frames if 20 <= f.seq < 40)
         assert driver.timecode is not None and driver.timecode.standard == vc.TC_PAL
@@ -315,3 +320,63 @@ def test_close_ends_a_blocked_read(raw_server: Callable[..., RawServer]) -> None
 
 def struct_u32(value: int) -> bytes:
     return vc.U32.pack(value)
+
+
+# -- the real Vicon DataStream SDK client (pyvicon-datastream, the `vicon` extra) ----------------------
+SIM_SCRIPT = """
+import sys, numpy as np
+from visemespace.drivers.recordings import Recording
+from visemespace.simulators.replay import ReplayOptions
+from visemespace.simulators.vicon import ViconSimulator
+pos = np.load(sys.argv[1])
+labels = tuple(sys.argv[2].split(","))
+sim = ViconSimulator(Recording(labels, pos, 100.0, "mm", name="Face"), options=ReplayOptions(loop=True))
+print(sim.start(), flush=True)
+sys.stdin.read()  # until the test closes our stdin
+sim.stop()
+"""
+
+
+@pytest.mark.parametrize("mode", ["ClientPull", "ServerPush", "ClientPullPreFetch"])
+def test_real_vicon_sdk_client(mode: str, tmp_path: Path) -> None:
+    """The SDK's own client against the simulator (in a subprocess: the binding holds the GIL in GetFrame)."""
+    sdk = pytest.importorskip("pyvicon_datastream")
+    rec = make_recording(("Alice:LipU", "Alice:LipD", "Bob:Chin"), n=400)
+    np.save(tmp_path / "pos.npy", rec.positions)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SIM_SCRIPT, str(tmp_path / "pos.npy"), ",".join(rec.labels)],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    client = sdk.PyViconDatastream()
+    try:
+        assert proc.stdout is not None
+        port = int(proc.stdout.readline())
+        assert client.connect(f"127.0.0.1:{port}") == sdk.Result.Success
+        client.enable_marker_data()
+        client.enable_unlabeled_marker_data()
+        assert client.set_stream_mode(sdk.StreamMode[mode]) == sdk.Result.Success
+        checked = occluded = 0
+        deadline = time.monotonic() + 20.0
+        while (checked < 30 or not occluded) and time.monotonic() < deadline:
+            if client.get_frame() != sdk.Result.Success or client.get_subject_count() != 2:
+                continue
+            seq = client.get_frame_number() - 1  # the SDK reports FrameID + 1
+            names = [client.get_subject_name(i) for i in range(2)]
+            assert names == ["Alice", "Bob"] and client.get_frame_rate() == RATE
+            for label, expected in zip(rec.labels, rec.positions[seq % rec.n_frames], strict=True):
+                subject, marker = label.split(":")
+                got = client.get_marker_global_translation(subject, marker)
+                if np.isnan(expected).any():
+                    assert got is None  # Occluded=true
+                    occluded += 1
+                else:
+                    np.testing.assert_array_equal(got, expected)
+            assert client.get_marker_count("Alice") == 2
+            assert [client.get_marker_name("Alice", i) for i in range(2)] == ["LipU", "LipD"]
+            checked += 1
+        assert checked >= 30 and occluded, f"{mode}: {checked} frames, {occluded} occluded markers"
+    finally:
+        client.disconnect()
+        assert proc.stdin is not None
+        proc.stdin.close()
+        proc.wait(10)
