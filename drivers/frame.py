@@ -48,5 +48,5 @@ class MarkerFrame:
             positions: (n_markers, 3) array; NaN marks a gap.
         """
         pos = np.asarray(positions, dtype=np.float64)
-        valid = np.isfinite(pos).all(axis=1)
+        valid = np.asarray(np.isfinite(pos).all(axis=1))
         return cls(seq, t_source, t_recv, labels, pos, valid)
