@@ -232,9 +232,10 @@ def _section(name: str, where: str, table: Any, base: Path) -> Any:
 
 def resolve_file_url(url: str, base: Path) -> str:
     """A ``file://`` URL with a relative path made absolute against ``base`` (other URLs unchanged)."""
-    if not url.lower().startswith("file://"):
+    low = url.lower()
+    if not low.startswith("file:"):
         return url
-    rest = url[len("file://") :]
+    rest = url[len("file://") :] if low.startswith("file://") else url[len("file:") :]
     path, sep, query = rest.partition("?")
     if not path or Path(path).is_absolute():
         return url

@@ -130,6 +130,10 @@ class Service:
                 raise ServiceError("no source: set [source] url in the config (e.g. vicon://HOST:801)")
             driver = open_source(config.source.url)
         self.driver = driver
+        #: units the source delivers: the config's, else what the driver knows (file://), else the model's
+        self.source_units = config.source.units or str(getattr(driver, "units", "") or "")
+        if self.source_units not in ("", "mm", "cm", "m"):
+            self.source_units = ""
         self._own_context = context is None
         self.context = context or zmq.Context()
         self.notifier = notifier or Notifier()
@@ -162,7 +166,7 @@ class Service:
                 self.endpoints["control"] = self.control.endpoint
             if self.config.record.enabled and self.config.record.path is not None:
                 path = journal_path(self.config.record.path)
-                self.journal = JournalWriter(path, units=self.config.source.units or self.model.units,
+                self.journal = JournalWriter(path, units=self.source_units or self.model.units,
                                              rate=self.driver.rate,
                                              source=self.config.source.url)
                 log.info("journal: %s", path)
@@ -319,7 +323,7 @@ class Service:
         c = self.counters
         model = self.model
         pipeline = Pipeline(model, hold_time=self.config.pipeline.hold_time)
-        src_units = self.config.source.units
+        src_units = self.source_units
         labelmap = self.labelmap = LabelMap(model.labels, model.units, src_units)
         mm = model_units_to_mm(model)
         lat = c.latency
@@ -410,6 +414,11 @@ class Service:
         with self._lock:
             pub_stats = dict(self._pub_stats)
         return status_message(self, pub_stats, advance=False)
+
+    @property
+    def stats(self) -> dict[str, Any]:
+        """The same map as :meth:`status` (counters, rates, latency, source state)."""
+        return self.status()
 
     def reload_model(self, timeout: float = 5.0) -> Model:
         """Load the model file again, check it and swap it in between frames (the stream goes on)."""

@@ -146,3 +146,8 @@ def test_relative_file_url_resolves_against_the_config(tmp_path: Path) -> None:
     assert cfg.source.url == "file:///abs/a.csv"
     cfg = load_config(_write(tmp_path, '[source]\nurl = "qtm://10.0.0.1"\n'))
     assert cfg.source.url == "qtm://10.0.0.1"
+
+
+def test_short_file_url_form_resolves_too(tmp_path: Path) -> None:
+    cfg = load_config(_write(tmp_path, '[source]\nurl = "file:a.c3d"\n'))
+    assert cfg.source.url == f"file://{(tmp_path.resolve() / 'a.c3d').as_posix()}"

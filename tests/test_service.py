@@ -153,7 +153,7 @@ def test_live_faps_equal_the_offline_pipeline_and_no_frame_is_lost(running) -> N
         assert f.quality["head"] == res.head
         assert f.t_source == pytest.approx(rec.times[k])
         assert f.t_pub >= f.t_recv and f.latency >= 0
-    wait_until(lambda: svc.status()["frames_out"] == rec.n_frames, timeout=10)
+    wait_until(lambda: svc.stats["frames_out"] == rec.n_frames, timeout=10)
     st = svc.status()
     assert st["frames_in"] == rec.n_frames and st["dropped"] == 0 and st["errors"] == 0
 
@@ -277,3 +277,38 @@ def test_drop_oldest_under_overload_counts_drops() -> None:
     finally:
         svc.stop()
     assert svc.counters.frames_out + svc.queue.dropped == rec.n_frames
+
+
+def test_file_source_end_to_end_fap_file_and_journal_equal_offline(tmp_path: Path) -> None:
+    """The real file:// driver: the daemon's .fap output equals Pipeline.process run offline, frame by frame,
+    and the journal holds the recording exactly."""
+    from visemespace.daemon.config import FapFileConfig, SourceConfig
+    from visemespace.daemon.fapfile import read_fap
+
+    rec = animface_recording(400)
+    take = tmp_path / "take.csv"
+    from visemespace.drivers.recordings import save_recording
+
+    save_recording(rec, take)
+    model = animface_model()
+    cfg = make_config(
+        source=SourceConfig(url=f"file://{take}?speed=0"),
+        fap=FapFileConfig(enabled=True, path=tmp_path / "live.fap"),
+        record=RecordConfig(enabled=True, path=tmp_path / "j.vsj"),
+    )
+    svc = Service(cfg, model=model).start()
+    try:
+        wait_until(lambda: svc.counters.frames_out == rec.n_frames, timeout=60)
+    finally:
+        assert svc.stop()
+    fps, frames, mask, values = read_fap(tmp_path / "live.fap")
+    assert fps == rec.rate and len(frames) == rec.n_frames
+    offline = Pipeline(model)
+    order = rec.indices(model.labels)
+    cols = np.array(model.fap_map.numbers) - 1
+    for k in range(rec.n_frames):
+        res = offline.process(rec.positions[k][order], float(rec.times[k]))
+        np.testing.assert_array_equal(values[k, cols], res.faps, err_msg=f"frame {k}")
+    back = read_journal(tmp_path / "j.vsj")
+    np.testing.assert_array_equal(back.positions, rec.positions)
+    assert back.units == rec.units == "cm"
