@@ -10,6 +10,7 @@ so a missing optional dependency of one driver never breaks the others.
 | ``osc`` | ``osc`` | ``osc://BIND_HOST:PORT`` |
 | ``serial`` | ``serial_line`` | ``serial:DEVICE`` or ``serial:PYSERIAL_URL`` |
 | ``file`` | ``file`` | ``file://PATH?speed=1&loop=0`` |
+| ``natnet`` | ``natnet`` | ``natnet://HOST[:PORT]`` (OptiTrack Motive) |
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ SCHEMES: dict[str, tuple[str, str]] = {
     "osc": ("osc", "OSCDriver"),
     "serial": ("serial_line", "SerialDriver"),
     "file": ("file", "FileDriver"),
+    "natnet": ("natnet", "NatNetDriver"),
 }
 
 

@@ -16,6 +16,7 @@ PROTOCOLS: dict[str, tuple[str, str]] = {
     "qtm": ("qtm", "QTMSimulator"),
     "osc": ("osc", "OSCSimulator"),
     "serial": ("serial_line", "SerialSimulator"),
+    "natnet": ("natnet", "NatNetSimulator"),
 }
 
 
