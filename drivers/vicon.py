@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import socket
+import struct
 import time
 from collections import deque
 
@@ -46,6 +47,7 @@ CONNECT_TIMEOUT = 2.0
 REQUEST_RETRY = 1.0  # the SDK gives up on a pull after 1000 ms; we ask again
 PING_INTERVAL = 0.25
 RECV_SIZE = 1 << 18
+LINGER_0 = struct.pack("ii", 1, 0)  # close with RST, no lingering
 DENSE_CELLS = 1 << 20  # largest (subject id x marker id) lookup table kept dense
 
 
@@ -367,6 +369,7 @@ class ViconDriver(Driver):
         if sock is None:
             return
         with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, LINGER_0)
             sock.shutdown(socket.SHUT_RDWR)
         sock.close()
 

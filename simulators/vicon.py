@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import socket
+import struct
 import threading
 import time
 from collections import deque
@@ -236,6 +237,8 @@ class ViconSimulator:
             if t is not threading.current_thread():
                 t.join(timeout=5.0)
         for c in clients:
+            with contextlib.suppress(OSError):
+                c.sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
             c.sock.close()
         if self._listener is not None:
             self._listener.close()
