@@ -138,3 +138,22 @@ def test_speak_on_the_animface_model_closes_the_lips_at_each_bilabial(model: Mod
             near = (times >= s.start - 0.5 / fps) & (times <= s.end + 0.5 / fps)
             around = (times >= segs[i - 1].start) & (times <= segs[i + 1].end)
             assert gap[near].min() == gap[around].min() and gap[near].min() < 0, s
+
+
+def test_transition_comparison_figures(model: Model, tmp_path: Path) -> None:
+    from visemespace.daemon.speech.compare import compare, plot, table
+
+    segs = parse_csv(LABELS)
+    results = compare(model, segs, rate=100.0)
+    assert list(results) == ["linear", "smooth", "dominance", "marker spline"]
+    for name in ("linear", "smooth", "marker spline"):
+        assert results[name]["hit_fap"] < 1e-6 and results[name]["hit_mm"] < 1e-9  # through every key-frame
+    assert results["dominance"]["hit_fap"] > 1.0                                   # coarticulation: it blends
+    assert results["smooth"]["jerk_fap"] < results["linear"]["jerk_fap"]
+    assert results["dominance"]["jerk_fap"] < results["linear"]["jerk_fap"]
+    assert all(r["bilabial_gap_mm"] < 0 for r in results.values())
+    assert table(results).count("\n") == 5
+    from visemespace.daemon.speech.animate import timeline
+
+    plot(model, segs, results, str(tmp_path / "t.png"), timeline(segs)[1])
+    assert (tmp_path / "t.png").stat().st_size > 10_000

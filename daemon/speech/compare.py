@@ -1,0 +1,148 @@
+"""Compare the transition methods and the marker-space baseline on one phoneme sequence (docs/transitions.md).
+
+``python -m visemespace.daemon.speech.compare --model M [--text TEXT | --labels FILE] [--plot FILE.png]``
+prints a Markdown table of smoothness and key-frame figures and draws the lip, jaw and rounding tracks.
+
+Figures, per method, at ``--rate`` frames per second (default 100, so derivatives are meaningful):
+
+- RMS jerk of the FAP tracks (FAPU/s³) and of the marker tracks (mm/s³): third finite difference;
+- key-frame hit error: RMS over segments of the FAP error at each segment's centre (FAPU), and the largest
+  marker error there (mm);
+- largest marker step between frames (mm), and the mean outer-lip gap change at bilabial centres (mm).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from .animate import animate, marker_baseline
+from .keyframes import model_keyframes
+from .labels import Segment
+from .transitions import max_step, rms_jerk, trajectory
+
+UNIT_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+METHODS = ("linear", "smooth", "dominance", "marker spline")
+
+
+def compare(model: Any, segments: Sequence[Segment], rate: float = 100.0) -> dict[str, dict[str, Any]]:
+    """{method: {"times", "markers" (T, n_face, 3), "faps" (T, n_fap), figures...}} for the four methods."""
+    keys = model_keyframes(model).keys
+    mm = UNIT_MM[model.units]
+    out: dict[str, dict[str, Any]] = {}
+    base = animate(model, segments, method="linear", rate=rate)
+    times, centres, visemes = base.times, base.centres, base.visemes
+    key_faps = model.fap_map.values(keys[visemes])
+    key_markers = model.faces(keys[visemes]) * mm
+    bilabial = visemes == 1
+    pi = model.points_index
+    for method in METHODS:
+        if method == "marker spline":
+            markers, faps = marker_baseline(model, times, centres, visemes, keys)
+            _, faps_c = marker_baseline(model, centres, centres, visemes, keys)
+            markers_c, _ = marker_baseline(model, centres, centres, visemes, keys)
+        else:
+            anim = animate(model, segments, method=method, rate=rate)
+            markers, faps = model.faces(anim.pcs), model.fap_map.values(anim.pcs)
+            pcs_c = trajectory(method, centres, centres, visemes.tolist(), keys)  # the path at the centres
+            markers_c, faps_c = model.faces(pcs_c), model.fap_map.values(pcs_c)
+        markers = markers * mm
+        markers_c = markers_c * mm
+        n = markers.shape[0]
+        gap_c = (markers_c[:, pi["8.1"], 1] - markers_c[:, pi["8.2"], 1]) - \
+            (model.neutral[pi["8.1"], 1] - model.neutral[pi["8.2"], 1]) * mm
+        out[method] = {
+            "times": times,
+            "markers": markers,
+            "faps": faps,
+            "jerk_fap": rms_jerk(faps, rate),
+            "jerk_mm": rms_jerk(markers.reshape(n, -1), rate),
+            "hit_fap": float(np.sqrt(np.mean((faps_c - key_faps) ** 2))),
+            "hit_mm": float(np.abs(markers_c - key_markers).max()),
+            "step_mm": max_step(markers.reshape(n, -1)),
+            "bilabial_gap_mm": float(gap_c[bilabial].mean()) if bilabial.any() else float("nan"),
+        }
+    return out
+
+
+def table(results: dict[str, dict[str, Any]]) -> str:
+    """The figures as a Markdown table."""
+    lines = ["| method | RMS jerk, FAPs (FAPU/s³) | RMS jerk, markers (mm/s³) | key-frame error at centres, "
+             "FAPs RMS (FAPU) | key-frame error, markers max (mm) | largest step (mm/frame) | "
+             "lip gap at bilabials (mm) |", "|---|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        lines.append(f"| {name} | {r['jerk_fap']:.3g} | {r['jerk_mm']:.3g} | {r['hit_fap']:.1f} | "
+                     f"{r['hit_mm']:.2f} | {r['step_mm']:.2f} | {r['bilabial_gap_mm']:+.1f} |")
+    return "\n".join(lines)
+
+
+def plot(model: Any, segments: Sequence[Segment], results: dict[str, dict[str, Any]], path: str,
+         visemes: np.ndarray) -> None:
+    """Lip gap, jaw drop and lip protrusion (mm from neutral) over time for each method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pi = model.points_index
+    mm = UNIT_MM[model.units]
+    nz = model.neutral * mm
+    fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
+    tracks = (
+        ("outer-lip gap 8.1-8.2 (mm)", lambda m: (m[:, pi["8.1"], 1] - m[:, pi["8.2"], 1])
+         - (nz[pi["8.1"], 1] - nz[pi["8.2"], 1])),
+        ("jaw drop 2.1 (mm)", lambda m: nz[pi["2.1"], 1] - m[:, pi["2.1"], 1]),
+        ("lip protrusion 8.1/8.2 (mm)", lambda m: 0.5 * (m[:, pi["8.1"], 2] + m[:, pi["8.2"], 2]
+                                                       - nz[pi["8.1"], 2] - nz[pi["8.2"], 2])),
+    )
+    styles = {"linear": ":", "smooth": "--", "dominance": "-", "marker spline": "-."}
+    for ax, (label, fn) in zip(axes, tracks, strict=True):
+        for s, v in zip(segments, visemes, strict=True):
+            if v == 1:
+                ax.axvspan(s.start, s.end, color="0.9")
+        for name, r in results.items():
+            ax.plot(r["times"], fn(r["markers"]), styles[name], label=name, lw=1.3)
+        ax.set_ylabel(label)
+        ax.axhline(0.0, color="0.6", lw=0.5)
+    for s in segments:
+        axes[0].text(s.centre, 1.02, s.phoneme, transform=axes[0].get_xaxis_transform(), ha="center",
+                     fontsize=7)
+    axes[0].legend(loc="upper right", fontsize=8, ncol=4)
+    axes[-1].set_xlabel("time (s); grey: bilabials p b m")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from ..model import Model
+    from .animate import timeline
+    from .labels import load_labels
+
+    p = argparse.ArgumentParser(prog="python -m visemespace.daemon.speech.compare", description=__doc__)
+    p.add_argument("--model", required=True)
+    p.add_argument("--text", default="The birch canoe slid on the smooth planks.")
+    p.add_argument("--labels", help="use these labels instead of espeak-ng on --text")
+    p.add_argument("--rate", type=float, default=100.0)
+    p.add_argument("--plot")
+    args = p.parse_args(argv)
+    model = Model.load(args.model)
+    if args.labels:
+        segments = load_labels(args.labels)
+    else:
+        from .tts import synthesize
+
+        segments = synthesize(args.text).segments
+    results = compare(model, segments, args.rate)
+    print(table(results))
+    if args.plot:
+        plot(model, segments, results, args.plot, timeline(segments)[1])
+        print(f"\nplot -> {args.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
