@@ -1,0 +1,274 @@
+"""The live daemon end to end: latency, lossless rate and CPU per frame, each next to a bare relay.
+
+The daemon (``Service``: capture thread, queue, label map, ``Pipeline.process``, msgpack, ZeroMQ PUB) runs
+in a child process; so does the **baseline**, a bare relay over the same transports (the same driver reads
+the same source, one small msgpack map per frame goes out on ZeroMQ PUB; no queue, no pipeline). This
+process is the source and the subscriber. The model is trained on the AnimFace jaw take (in mm).
+
+1. Latency source -> subscriber at 120 Hz and 1 kHz: this process sends QTM-layout OSC bundles over UDP
+   (the ``osc://`` driver) whose timestamp is the send time; latency = subscriber receive - send time.
+2. Highest lossless rate with the Vicon source in ServerPush (``vicon://...&mode=push``; the Vicon
+   simulator replays the take at increasing speed): lossless = every frame number arrives at the
+   subscriber, at the offered rate.
+3. CPU per frame at 250 Hz: the child's user+system CPU time over a paced OSC window, divided by frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import zmq
+
+from bench.common import percentiles, row
+
+ROOT = Path(__file__).resolve().parent.parent
+TAKE = ROOT.parent / "shared" / "data" / "animface" / "JawMoCap.csv"
+LAYOUT = ROOT / "configs" / "layouts" / "animface.toml"
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+# -- the child: daemon or bare relay ------------------------------------------------------------------------
+
+
+def serve(mode: str, url: str, endpoint: str, model_path: str) -> None:
+    stop = {"flag": False}
+
+    def on_term(*_: object) -> None:
+        stop["flag"] = True
+
+    signal.signal(signal.SIGTERM, on_term)
+    logging.basicConfig(level=logging.ERROR)  # this child is its own program: keep its stderr quiet
+    if mode == "daemon":
+        from visemespace.daemon.config import Config, ControlConfig, ModelConfig, SourceConfig, ZmqConfig
+        from visemespace.daemon.service import Service
+
+        cfg = Config.default(source=SourceConfig(url=url), model=ModelConfig(path=Path(model_path)),
+                             zmq=ZmqConfig(endpoint=endpoint, hwm=100000), control=ControlConfig(enabled=False))
+        svc = Service(cfg).start()
+        print("ready", flush=True)
+        while not stop["flag"] and not svc.wait(0.1):
+            pass
+        svc.stop()
+        print(json.dumps({"frames_in": svc.counters.frames_in, "frames_out": svc.counters.frames_out}), flush=True)
+        return
+    from visemespace.drivers import open_source
+
+    driver = open_source(url)
+    ctx = zmq.Context()
+    pub = ctx.socket(zmq.PUB)
+    pub.setsockopt(zmq.LINGER, 0)
+    pub.setsockopt(zmq.SNDHWM, 100000)
+    pub.bind(endpoint)
+    packer = msgpack.Packer()
+    print("ready", flush=True)
+    n = 0
+    while not stop["flag"]:
+        f = driver.read(0.05)
+        if f is None:
+            continue
+        pub.send(b"fap", zmq.SNDMORE)
+        pub.send(packer.pack({"v": 1, "seq": f.seq, "t_source": f.t_source, "t_recv": f.t_recv,
+                              "t_pub": time.time()}))
+        n += 1
+    driver.close()
+    pub.close(0)
+    ctx.term()
+    print(json.dumps({"frames_in": n, "frames_out": n}), flush=True)
+
+
+class Child:
+    def __init__(self, mode: str, url: str, endpoint: str, model_path: Path) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "bench.bench_daemon", "--serve", mode, "--url", url, "--endpoint", endpoint,
+             "--model", str(model_path)],
+            cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if line.strip() != "ready":
+            self.proc.kill()
+            raise RuntimeError(f"{mode} child did not start: {line!r}")
+
+    def cpu(self) -> float:
+        """User + system CPU seconds of the child so far (from /proc)."""
+        fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+    def stop(self) -> dict:
+        self.proc.send_signal(signal.SIGTERM)
+        out, _ = self.proc.communicate(timeout=30)
+        return json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+
+
+# -- this process: source and subscriber ---------------------------------------------------------------------
+
+
+def _sub(ctx: zmq.Context, endpoint: str) -> zmq.Socket:
+    s = ctx.socket(zmq.SUB)
+    s.setsockopt(zmq.LINGER, 0)
+    s.setsockopt(zmq.RCVHWM, 0)
+    s.setsockopt(zmq.SUBSCRIBE, b"fap")
+    s.connect(endpoint)
+    return s
+
+
+def osc_run(mode: str, rate: float, seconds: float, model_path: Path, rec) -> tuple[list[float], float, int]:
+    """Paced OSC frames through a child; (latencies s, child CPU s over the window, frames sent)."""
+    from visemespace.drivers.osc_codec import OSCFrameEncoder
+
+    port = free_port(socket.SOCK_DGRAM)
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+    child = Child(mode, f"osc://127.0.0.1:{port}", endpoint, model_path)
+    ctx = zmq.Context()
+    sub = _sub(ctx, endpoint)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    enc = OSCFrameEncoder(rec.labels)
+    pos = rec.positions.astype(np.float64)
+    lat: list[float] = []
+    try:
+        # join: send until the subscriber sees a frame, then drain
+        seq = 0
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            tx.sendto(enc.encode(seq, int(time.time() * 1e6), pos[seq % len(pos)]), ("127.0.0.1", port))
+            seq += 1
+            if sub.poll(20):
+                break
+        while sub.poll(200):
+            sub.recv_multipart()
+        n = int(rate * seconds)
+        cpu0 = child.cpu()
+        t0 = time.monotonic()
+        for k in range(n):
+            due = t0 + k / rate
+            while True:
+                now = time.monotonic()
+                if now >= due:
+                    break
+                if sub.poll(max(0, int((due - now) * 1000) - 1)):
+                    topic, payload = sub.recv_multipart()
+                    lat.append(time.time() - msgpack.unpackb(payload, strict_map_key=False)["t_source"])
+            tx.sendto(enc.encode(seq, int(time.time() * 1e6), pos[seq % len(pos)]), ("127.0.0.1", port))
+            seq += 1
+        while len(lat) < n and sub.poll(1000):
+            topic, payload = sub.recv_multipart()
+            lat.append(time.time() - msgpack.unpackb(payload, strict_map_key=False)["t_source"])
+        cpu = child.cpu() - cpu0
+    finally:
+        tx.close()
+        sub.close(0)
+        ctx.term()
+        child.stop()
+    return lat, cpu, n
+
+
+def push_run(mode: str, speed: float, seconds: float, model_path: Path, rec) -> tuple[bool, float]:
+    """Vicon ServerPush at ``60 * speed`` Hz: (lossless?, delivered frames/s)."""
+    from visemespace.simulators.replay import ReplayOptions
+    from visemespace.simulators.vicon import ViconSimulator
+
+    sim = ViconSimulator(rec, options=ReplayOptions(speed=speed, loop=True), subject="face")
+    port = sim.start()
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+    try:
+        child = Child(mode, f"vicon://127.0.0.1:{port}?subject=face&mode=push", endpoint, model_path)
+    except BaseException:
+        sim.stop()
+        raise
+    ctx = zmq.Context()
+    sub = _sub(ctx, endpoint)
+    seqs: list[int] = []
+    try:
+        if not sub.poll(20000):
+            return False, 0.0
+        sub.recv_multipart()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            if sub.poll(100):
+                seqs.append(msgpack.unpackb(sub.recv_multipart()[1], strict_map_key=False)["seq"])
+        elapsed = time.monotonic() - t0
+    finally:
+        sub.close(0)
+        ctx.term()
+        child.stop()
+        sim.stop()
+    if len(seqs) < 2:
+        return False, 0.0
+    s = np.array(seqs)
+    complete = bool(np.all(np.diff(s) == 1))
+    delivered = len(seqs) / elapsed
+    return complete and delivered >= 0.95 * 60.0 * speed, delivered
+
+
+def main() -> None:
+    if not TAKE.exists():
+        print(f"  skipped: {TAKE} not found")
+        return
+    from visemespace.daemon.layout import load_layout
+    from visemespace.daemon.model import train
+    from visemespace.drivers.recordings import load_recording
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-daemon-"))
+    layout = tmp / "animface-mm.toml"
+    layout.write_text(LAYOUT.read_text().replace('units = "cm"', 'units = "mm"'))
+    rec = load_recording(TAKE, assume_units="cm").converted("mm")
+    model = train([rec], load_layout(layout))[0]
+    model_path = tmp / "model.npz"
+    model.save(model_path)
+    print(f"  model: {len(model.labels)} markers, K={model.space.k}, {len(model.fap_map.numbers)} FAPs; "
+          "source -> child (relay | daemon) -> subscriber, one host")
+
+    print("  latency, OSC source -> ZMQ subscriber (ms):")
+    for rate, seconds in ((120.0, 5.0), (1000.0, 4.0)):
+        res = {m: osc_run(m, rate, seconds, model_path, rec) for m in ("relay", "daemon")}
+        (bl, _, bn), (dl, _, dn) = res["relay"], res["daemon"]
+        bp = [x * 1000 for x in percentiles(bl, (50, 99))]
+        dp = [x * 1000 for x in percentiles(dl, (50, 99))]
+        row(f"{rate:g} Hz p50 ({len(dl)}/{dn} frames)", dp[0], "ms", bp[0], "relay")
+        row(f"{rate:g} Hz p99", dp[1], "ms", bp[1], "relay")
+
+    print("  CPU per frame at 250 Hz (child user+system):")
+    res = {m: osc_run(m, 250.0, 4.0, model_path, rec) for m in ("relay", "daemon")}
+    row("daemon CPU per frame", res["daemon"][1] / res["daemon"][2] * 1e6, "us",
+        res["relay"][1] / res["relay"][2] * 1e6, "relay")
+
+    print("  highest lossless rate, Vicon ServerPush (simulator replaying the take faster):")
+    best = {"relay": 0.0, "daemon": 0.0}
+    for mode in ("relay", "daemon"):
+        for speed in (16.0, 50.0, 100.0, 200.0, 400.0):
+            ok, delivered = push_run(mode, speed, 2.0, model_path, rec)
+            print(f"    {mode:<6} offered {60 * speed:8.0f} Hz: delivered {delivered:8.0f}/s "
+                  f"{'lossless' if ok else 'LOSS or behind'}", flush=True)
+            if not ok:
+                break
+            best[mode] = 60 * speed
+    row("highest lossless rate", best["daemon"], "Hz", best["relay"], "relay")
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--serve", choices=("relay", "daemon"))
+    ap.add_argument("--url")
+    ap.add_argument("--endpoint")
+    ap.add_argument("--model")
+    a = ap.parse_args()
+    if a.serve:
+        serve(a.serve, a.url, a.endpoint, a.model)
+    else:
+        main()
