@@ -237,7 +237,7 @@ def main() -> None:
     print("  latency, OSC source -> ZMQ subscriber (ms):")
     for rate, seconds in ((120.0, 5.0), (1000.0, 4.0)):
         res = {m: osc_run(m, rate, seconds, model_path, rec) for m in ("relay", "daemon")}
-        (bl, _, bn), (dl, _, dn) = res["relay"], res["daemon"]
+        (bl, _, _), (dl, _, dn) = res["relay"], res["daemon"]
         bp = [x * 1000 for x in percentiles(bl, (50, 99))]
         dp = [x * 1000 for x in percentiles(dl, (50, 99))]
         row(f"{rate:g} Hz p50 ({len(dl)}/{dn} frames)", dp[0], "ms", bp[0], "relay")
