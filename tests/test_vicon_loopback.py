@@ -330,21 +330,26 @@ from visemespace.simulators.replay import ReplayOptions
 from visemespace.simulators.vicon import ViconSimulator
 pos = np.load(sys.argv[1])
 labels = tuple(sys.argv[2].split(","))
-sim = ViconSimulator(Recording(labels, pos, 100.0, "mm", name="Face"), options=ReplayOptions(loop=True))
+quality = sys.argv[3] == "1"  # ObjectQuality every frame, statics once, Contents.EnumsUnchanged for the rest
+sim = ViconSimulator(Recording(labels, pos, 100.0, "mm", name="Face"), options=ReplayOptions(loop=True),
+                     object_quality=quality, statics_every=1e9 if quality else 1.0)
 print(sim.start(), flush=True)
 sys.stdin.read()  # until the test closes our stdin
 sim.stop()
 """
 
 
-@pytest.mark.parametrize("mode", ["ClientPull", "ServerPush", "ClientPullPreFetch"])
-def test_real_vicon_sdk_client(mode: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("mode", "quality"),
+    [("ClientPull", False), ("ServerPush", False), ("ClientPullPreFetch", False), ("ServerPush", True)],
+)
+def test_real_vicon_sdk_client(mode: str, quality: bool, tmp_path: Path) -> None:
     """The SDK's own client against the simulator (in a subprocess: the binding holds the GIL in GetFrame)."""
     sdk = pytest.importorskip("pyvicon_datastream")
     rec = make_recording(("Alice:LipU", "Alice:LipD", "Bob:Chin"), n=400)
     np.save(tmp_path / "pos.npy", rec.positions)
     proc = subprocess.Popen(
-        [sys.executable, "-c", SIM_SCRIPT, str(tmp_path / "pos.npy"), ",".join(rec.labels)],
+        [sys.executable, "-c", SIM_SCRIPT, str(tmp_path / "pos.npy"), ",".join(rec.labels), str(int(quality))],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
     client = sdk.PyViconDatastream()
