@@ -49,7 +49,8 @@ def bind(sock: zmq.Socket, endpoint: str, what: str) -> str:
     except zmq.ZMQError as exc:
         hint = " (is another visemespace running? pick another port in the config)" \
             if exc.errno == zmq.EADDRINUSE else ""
-        raise PublishError(f"cannot bind the {what} socket to {endpoint}: {exc.strerror}{hint}") from None
+        reason = zmq.strerror(exc.errno) if exc.errno else str(exc)
+        raise PublishError(f"cannot bind the {what} socket to {endpoint}: {reason}{hint}") from None
     last = sock.getsockopt(zmq.LAST_ENDPOINT)
     return last.decode() if isinstance(last, bytes) else str(last)
 
