@@ -310,7 +310,7 @@ class PhonemeReceiver:
 def run_live(model: Any, url: str, publishers: Any, *, rate: float = 25.0, method: str = "dominance",
              alphabet: str = "auto", delay: float = 0.1, stop: threading.Event | None = None,
              on_ready: Callable[[PhonemeReceiver], None] | None = None) -> int:
-    """Receive phonemes on ``url`` and publish a frame every 1/``rate`` s until ``stop``; returns frames sent.
+    """Receive phonemes on ``url``, publish a frame every 1/``rate`` s until ``stop`` or Ctrl-C; frames sent.
 
     The receiver thread only queues events; this thread renders and publishes (it owns the publishers).
     """
@@ -335,6 +335,8 @@ def run_live(model: Any, url: str, publishers: Any, *, rate: float = 25.0, metho
             wait = t0 + sent / rate - time.monotonic()
             if wait > 0:
                 stop.wait(wait)
+    except KeyboardInterrupt:  # Ctrl-C ends a live session normally
+        pass
     finally:
         receiver.stop()
     log.info("live: %d frames, %d phonemes, %d bad messages", sent, receiver.events, receiver.bad)
