@@ -15,9 +15,8 @@ They are stored with the model in ``Model.extras`` under :data:`EXTRA_KEYS` (``v
 
 **Authoring** (:func:`default_keyframes`): each viseme is a handful of FAP targets (in FAP units, so they
 scale with the face): lips pressed for p/b/m, lower lip up and back for f/v, rounding and protrusion for
-w/u/ʃ,
-jaw opening for the open vowels, … (:data:`DEFAULT_FAP_TARGETS`). The key-frame is the maximum a-posteriori
-point of the viseme space given those targets:
+w/u/ʃ, jaw opening for the open vowels, … (:data:`DEFAULT_FAP_TARGETS`). The key-frame is the maximum
+a-posteriori point of the viseme space given those targets:
 ``argmin_e  Σ_f w_f (A_f e + b_f − t_f)² + λ (e − e₀)ᵀ Λ⁻¹ (e − e₀)``
 with ``A e + b`` the model's FAP map, ``e₀`` the neutral face's coordinates, Λ the PCA eigenvalues and FAPs
 without a target pulled weakly to 0. The prior keeps the result on the face's own learned motion: targets
@@ -74,10 +73,10 @@ class VisemeKeys:
         return {"viseme_keys": self.keys, "viseme_counts": self.counts, "viseme_spread": self.spread}
 
     def filled_from(self, other: VisemeKeys) -> VisemeKeys:
-        """These key-frames, with visemes that have no segments (count 0) taken from ``other``."""
+        """These key-frames, with visemes that have no segments (count 0, or a NaN key) taken from ``other``."""
         if other.keys.shape != self.keys.shape:
             raise KeyframeError("key-frame sets of different dimension")
-        missing = self.counts == 0
+        missing = (self.counts == 0) | ~np.all(np.isfinite(self.keys), axis=1)
         keys = np.where(missing[:, None], other.keys, self.keys)
         spread = np.where(missing[:, None], other.spread, self.spread)
         return VisemeKeys(keys, self.counts.copy(), spread)
@@ -232,10 +231,10 @@ def model_keyframes(model: Any) -> VisemeKeys:
     """The model's stored key-frames (missing visemes filled with defaults), else the authored defaults."""
     k = int(np.asarray(model.space.eigenvalues).shape[0])
     stored = from_extras(model.extras, k)
-    defaults = default_keyframes(model)
     if stored is None:
-        return defaults
-    return stored.filled_from(defaults) if np.any(stored.counts == 0) else stored
+        return default_keyframes(model)
+    missing = (stored.counts == 0) | ~np.all(np.isfinite(stored.keys), axis=1)
+    return stored.filled_from(default_keyframes(model)) if missing.any() else stored
 
 
 def recording_coordinates(model: Any, recording: Any, progress: Any = None) -> tuple[np.ndarray, np.ndarray]:
