@@ -190,6 +190,7 @@ class ViconSimulator:
         self.requests = 0
         self.bad_packets = 0
         self.disconnects = 0
+        self.statics_sent = 0  # frame packets that carried the statics
         self.frames_skipped = 0  # ServerPush frames a slow client missed (fell out of the ring)
 
     @property
@@ -441,6 +442,7 @@ class ViconSimulator:
                     client.sock.sendall(frame.packet(self, statics))
                     with self._cond:
                         self.packets_sent += 1
+                        self.statics_sent += statics
         except OSError:
             pass
         finally:

@@ -100,10 +100,11 @@ def test_round_trip_every_mode(mode: str, sim_factory: Callable[..., ViconSimula
 
 def test_units_are_converted_to_mm_and_gaps_stay_gaps(sim_factory: Callable[..., ViconSimulator]) -> None:
     rec = make_recording(units="cm")
-    sim = sim_factory(rec)
+    sim = sim_factory(rec, statics_every=0.02)  # statics re-sent often: labels stay the same tuple object
     with open_source(f"vicon://127.0.0.1:{sim.port}?mode=push") as driver:
-        frames = read_frames(driver, 20)
+        frames = read_frames(driver, 40)
         assert_frames_match(frames, rec, 10.0)
+        assert sim.statics_sent > 2
 
 
 def test_several_subjects_round_trip(sim_factory: Callable[..., ViconSimulator]) -> None:
