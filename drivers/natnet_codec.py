@@ -1,0 +1,534 @@
+"""Wire codec of OptiTrack NatNet (Motive's streaming protocol, UDP, little-endian), protocol 3.x and 4.0/4.1.
+
+Shared by the ``natnet://`` driver (client side) and the NatNet simulator (server side), so both ends agree
+on every byte. Layouts (see ``docs/protocol-natnet.md``):
+
+- every datagram: ``<HH`` message id, payload byte count (must equal the datagram's length - 4);
+- NAT_CONNECT: ``"Ping\\0"`` (old clients) or the 270-byte block of the 4.x clients with the requested
+  protocol version at bytes 265-268;
+- SERVERINFO: ``char[256]`` name, ``u8[4]`` application version, ``u8[4]`` NatNet version, then (3.0 and
+  later) ``u64`` high-resolution clock frequency, ``u16`` data port, ``u8`` multicast, ``u8[4]`` address;
+- MODELDEF: ``i32`` dataset count, per dataset ``i32`` type, [4.1: ``i32`` byte size], the body; a marker
+  set body is ``name\\0, i32 n, n x name\\0``;
+- FRAMEOFDATA: ``i32`` frame number, then eight (4.1: nine, with assets) lists, each ``i32`` count [4.1:
+  ``i32`` byte size], then the suffix (timecode, timestamps, params) and an optional 4-byte end tag.
+
+Decoding a frame indexes it once (:func:`parse_frame`, a handful of ``struct`` calls per list, none per
+marker) and reads a marker set's positions with one ``np.frombuffer`` (:func:`markerset_xyz`). Everything a
+peer could get wrong raises :class:`NatNetProtocolError` (a ``ValueError``); the caller counts and drops
+the datagram.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+COMMAND_PORT = 1510
+DATA_PORT = 1511
+MULTICAST_ADDRESS = "239.255.42.99"
+MAX_PAYLOAD = 0xFFFF  # the header's byte count is a u16
+#: protocol versions both ends speak, (major, minor)
+VERSIONS: tuple[tuple[int, int], ...] = ((3, 0), (3, 1), (4, 0), (4, 1))
+CONNECT_SIZE = 270  # OptiTrack's 4.x Python client; libNatNet 4.4 sends the first 269 bytes
+CONNECT_VERSION_OFFSET = 265
+END_OF_DATA = b"\0\0\0\0"
+
+HEADER = struct.Struct("<HH")
+SERVER_INFO = struct.Struct("<256s4s4sQHB4s")  # 279 bytes, protocol 3.0 and later
+SERVER_INFO_OLD = struct.Struct("<256s4s4s")  # 264 bytes, before 3.0
+_I32 = struct.Struct("<i")
+_I32X2 = struct.Struct("<ii")
+_F32 = struct.Struct("<f")
+_SUFFIX3 = struct.Struct("<IIdQQQh")  # timecode, subframe, timestamp, 3 hi-res stamps, params
+_SUFFIX4 = struct.Struct("<IIdQQQIIh")  # 4.x: + precision timestamp seconds, fraction
+_RIGID_BODY_SIZE = 38  # i32 id, 3f pos, 4f quat, f mean error, i16 params (3.0 and later)
+_MARKER_SIZE = 12
+
+
+class MessageId(IntEnum):
+    CONNECT = 0
+    SERVERINFO = 1
+    REQUEST = 2
+    RESPONSE = 3
+    REQUEST_MODELDEF = 4
+    MODELDEF = 5
+    REQUEST_FRAMEOFDATA = 6
+    FRAMEOFDATA = 7
+    MESSAGESTRING = 8
+    DISCONNECT = 9
+    KEEPALIVE = 10
+    DISCONNECTBYTIMEOUT = 11
+    ECHO_REQUEST = 12
+    ECHO_RESPONSE = 13
+    DISCOVERY = 14
+    UNRECOGNIZED = 100
+
+
+class DatasetType(IntEnum):
+    MARKERSET = 0
+    RIGID_BODY = 1
+    SKELETON = 2
+    FORCE_PLATE = 3
+    DEVICE = 4
+    CAMERA = 5
+    ASSET = 6
+
+
+class MarkerParams(IntEnum):
+    """Bits of a labelled marker's ``params``."""
+
+    OCCLUDED = 0x01
+    POINT_CLOUD_SOLVED = 0x02
+    MODEL_SOLVED = 0x04
+    HAS_MODEL = 0x08
+    UNLABELED = 0x10
+    ACTIVE = 0x20
+
+
+#: one labelled marker (protocol 3.0 and later): id = model id << 16 | member id
+LABELED_DTYPE = np.dtype(
+    [("id", "<i4"), ("xyz", "<f4", (3,)), ("size", "<f4"), ("params", "<i2"), ("residual", "<f4")]
+)
+#: one rigid body in a frame (protocol 3.0 and later)
+RIGID_BODY_DTYPE = np.dtype(
+    [("id", "<i4"), ("xyz", "<f4", (3,)), ("quat", "<f4", (4,)), ("error", "<f4"), ("params", "<i2")]
+)
+assert LABELED_DTYPE.itemsize == 26 and RIGID_BODY_DTYPE.itemsize == _RIGID_BODY_SIZE
+
+
+class NatNetProtocolError(ValueError):
+    """A datagram that does not follow the NatNet layout (wrong size, count, string ...)."""
+
+
+def parse_version(text: str) -> tuple[int, int]:
+    """``"4.1"`` -> ``(4, 1)``; ``ValueError`` unless it is one of :data:`VERSIONS`."""
+    major, sep, minor = text.strip().partition(".")
+    if sep and major.isdigit() and minor.isdigit() and (int(major), int(minor)) in VERSIONS:
+        return int(major), int(minor)
+    known = ", ".join(f"{a}.{b}" for a, b in VERSIONS)
+    raise ValueError(f"{text!r} is not a supported NatNet protocol version ({known})")
+
+
+def _sized(version: tuple[int, int]) -> bool:
+    """Do lists and datasets carry their byte size (4.1 and later)?"""
+    return version >= (4, 1)
+
+
+# -- messages ----------------------------------------------------------------------------------------------
+def encode_message(message_id: int, payload: bytes = b"") -> bytes:
+    """One datagram: header plus ``payload``."""
+    if len(payload) > MAX_PAYLOAD:
+        raise ValueError(f"NatNet payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+    return HEADER.pack(message_id, len(payload)) + payload
+
+
+def decode_message(datagram: bytes) -> tuple[int, bytes]:
+    """``(message id, payload)`` of a datagram whose header's byte count matches its length."""
+    n = len(datagram)
+    if n < HEADER.size:
+        raise NatNetProtocolError(f"datagram of {n} bytes is shorter than the 4-byte header")
+    message_id, size = HEADER.unpack_from(datagram, 0)
+    if size != n - HEADER.size:
+        raise NatNetProtocolError(f"message {message_id} says {size} payload bytes but carries {n - HEADER.size}")
+    return message_id, datagram[HEADER.size :]
+
+
+def encode_request(text: str) -> bytes:
+    """A NAT_REQUEST carrying a command string (``"FrameRate"``, ``"Bitstream,4.1"`` ...)."""
+    return encode_message(MessageId.REQUEST, text.encode("utf-8") + b"\0")
+
+
+def decode_string(payload: bytes) -> str:
+    """The text of a string payload up to its first NUL (undecodable bytes replaced; never raises)."""
+    return payload.split(b"\0", 1)[0].decode("utf-8", errors="replace")
+
+
+def encode_connect(version: tuple[int, int] | None = None) -> bytes:
+    """NAT_CONNECT: the 270-byte 4.x block asking for ``version``, or ``"Ping\\0"`` when None."""
+    if version is None:
+        return encode_message(MessageId.CONNECT, b"Ping\0")
+    block = bytearray(CONNECT_SIZE)
+    block[:4] = b"Ping"
+    block[CONNECT_VERSION_OFFSET : CONNECT_VERSION_OFFSET + 4] = bytes((version[0], version[1], 0, 0))
+    return encode_message(MessageId.CONNECT, bytes(block))
+
+
+def decode_connect(payload: bytes) -> tuple[int, int] | None:
+    """The protocol version a NAT_CONNECT asks for; None for the short form or an all-zero request."""
+    if len(payload) < CONNECT_VERSION_OFFSET + 4:
+        return None
+    major, minor = payload[CONNECT_VERSION_OFFSET], payload[CONNECT_VERSION_OFFSET + 1]
+    if major == 0:
+        return None
+    return int(major), int(minor)
+
+
+# -- server info -------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ServerInfo:
+    """A SERVERINFO reply. ``data_port`` and the rest are None from a server older than 3.0."""
+
+    name: str
+    app_version: tuple[int, int, int, int]
+    natnet_version: tuple[int, int, int, int]
+    clock_frequency: int | None = None
+    data_port: int | None = None
+    multicast: bool | None = None
+    multicast_address: str | None = None
+
+    @property
+    def version(self) -> tuple[int, int]:
+        return self.natnet_version[0], self.natnet_version[1]
+
+
+def _quad(data: bytes) -> tuple[int, int, int, int]:
+    return data[0], data[1], data[2], data[3]
+
+
+def encode_server_info(info: ServerInfo) -> bytes:
+    """The SERVERINFO datagram (279-byte payload; the 264-byte form when ``data_port`` is None)."""
+    name = info.name.encode("utf-8")[:255].ljust(256, b"\0")
+    app, nat = bytes(info.app_version), bytes(info.natnet_version)
+    if info.data_port is None:
+        return encode_message(MessageId.SERVERINFO, SERVER_INFO_OLD.pack(name, app, nat))
+    address = bytes(int(x) for x in (info.multicast_address or MULTICAST_ADDRESS).split("."))
+    payload = SERVER_INFO.pack(
+        name, app, nat, info.clock_frequency or 0, info.data_port, int(bool(info.multicast)), address
+    )
+    return encode_message(MessageId.SERVERINFO, payload)
+
+
+def decode_server_info(payload: bytes) -> ServerInfo:
+    """Read a SERVERINFO payload (264 bytes before protocol 3.0, 279 from 3.0 on)."""
+    n = len(payload)
+    if n < SERVER_INFO_OLD.size:
+        raise NatNetProtocolError(f"SERVERINFO of {n} bytes is shorter than {SERVER_INFO_OLD.size}")
+    name, app, nat = SERVER_INFO_OLD.unpack_from(payload, 0)
+    text = decode_string(name)
+    if nat[0] < 3:
+        return ServerInfo(text, _quad(app), _quad(nat))
+    if n != SERVER_INFO.size:
+        raise NatNetProtocolError(f"SERVERINFO for protocol {nat[0]}.{nat[1]} has {n} bytes, expected 279")
+    _, _, _, freq, port, mcast, addr = SERVER_INFO.unpack_from(payload, 0)
+    return ServerInfo(text, _quad(app), _quad(nat), freq, port, bool(mcast), ".".join(str(b) for b in addr))
+
+
+# -- model definitions -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ModelDef:
+    """Marker sets of a MODELDEF, ``{name: marker names}`` in file order.
+
+    ``unread`` names the dataset types that stopped the reading before the end (at protocol 3.x/4.0 a
+    force plate or device description cannot be skipped without a full parser); the marker sets listed
+    before it are still valid.
+    """
+
+    markersets: dict[str, tuple[str, ...]]
+    unread: int | None = None
+
+
+class _Cursor:
+    """Bounds-checked reads from one payload; every overrun is a NatNetProtocolError."""
+
+    __slots__ = ("data", "pos", "end")
+
+    def __init__(self, data: bytes, pos: int = 0, end: int | None = None) -> None:
+        self.data, self.pos, self.end = data, pos, len(data) if end is None else end
+
+    def need(self, k: int, what: str) -> None:
+        if k < 0 or self.end - self.pos < k:
+            raise NatNetProtocolError(f"{what} needs {k} bytes at offset {self.pos}, {self.end - self.pos} remain")
+
+    def i32(self, what: str) -> int:
+        self.need(4, what)
+        (value,) = _I32.unpack_from(self.data, self.pos)
+        self.pos += 4
+        return int(value)
+
+    def count(self, what: str, item_size: int = 1) -> int:
+        value = self.i32(what)
+        if value < 0 or value * item_size > self.end - self.pos:
+            raise NatNetProtocolError(f"{what} {value} does not fit in the {self.end - self.pos} bytes left")
+        return value
+
+    def string(self, what: str) -> str:
+        z = self.data.find(b"\0", self.pos, self.end)
+        if z < 0:
+            raise NatNetProtocolError(f"{what} at offset {self.pos} has no NUL terminator")
+        text = self.data[self.pos : z].decode("utf-8", errors="replace")
+        self.pos = z + 1
+        return text
+
+    def skip(self, k: int, what: str) -> None:
+        self.need(k, what)
+        self.pos += k
+
+
+def encode_modeldef(markersets: Sequence[tuple[str, Sequence[str]]], version: tuple[int, int]) -> bytes:
+    """The MODELDEF datagram describing ``markersets`` [(name, marker names)] at ``version``."""
+    parts = [_I32.pack(len(markersets))]
+    for name, labels in markersets:
+        body = b"".join(
+            [name.encode("utf-8") + b"\0", _I32.pack(len(labels))] + [x.encode("utf-8") + b"\0" for x in labels]
+        )
+        parts.append(_I32.pack(DatasetType.MARKERSET))
+        if _sized(version):
+            parts.append(_I32.pack(len(body)))
+        parts.append(body)
+    return encode_message(MessageId.MODELDEF, b"".join(parts))
+
+
+def _skip_rigid_body_description(cur: _Cursor, version: tuple[int, int]) -> None:
+    cur.string("rigid body name")
+    cur.skip(4 + 4 + 12, "rigid body id, parent, offset")
+    n = cur.count("rigid body marker count", 16)
+    cur.skip(n * 16, "rigid body markers")  # n x 3f positions, n x i32 active labels
+    if version[0] >= 4:
+        for _ in range(n):
+            cur.string("rigid body marker name")
+
+
+def decode_modeldef(payload: bytes, version: tuple[int, int]) -> ModelDef:
+    """Read the marker sets of a MODELDEF payload; other datasets are skipped (see :class:`ModelDef`)."""
+    cur = _Cursor(payload)
+    count = cur.count("dataset count", 4)
+    sets: dict[str, tuple[str, ...]] = {}
+    for i in range(count):
+        dtype = cur.i32(f"dataset {i + 1} type")
+        if _sized(version):
+            size = cur.count(f"dataset {i + 1} byte size")
+            end = cur.pos + size
+            if dtype == DatasetType.MARKERSET:
+                body = _Cursor(payload, cur.pos, end)
+                name, labels = _markerset_description(body)
+                if body.pos != end:
+                    raise NatNetProtocolError(f"marker set {name!r} says {size} bytes, uses {body.pos - cur.pos}")
+                sets[name] = labels
+            cur.pos = end
+            continue
+        if dtype == DatasetType.MARKERSET:
+            name, labels = _markerset_description(cur)
+            sets[name] = labels
+        elif dtype == DatasetType.RIGID_BODY:
+            _skip_rigid_body_description(cur, version)
+        elif dtype == DatasetType.SKELETON:
+            cur.string("skeleton name")
+            cur.skip(4, "skeleton id")
+            for _ in range(cur.count("skeleton rigid body count", 24)):
+                _skip_rigid_body_description(cur, version)
+        elif dtype == DatasetType.CAMERA:
+            cur.string("camera name")
+            cur.skip(28, "camera position and orientation")
+        else:
+            return ModelDef(sets, unread=dtype)
+    if cur.pos != len(payload):
+        raise NatNetProtocolError(f"{len(payload) - cur.pos} bytes follow the last of {count} datasets")
+    return ModelDef(sets)
+
+
+def _markerset_description(cur: _Cursor) -> tuple[str, tuple[str, ...]]:
+    name = cur.string("marker set name")
+    n = cur.count(f"marker count of {name!r}", 1)
+    labels = tuple(cur.string(f"marker name in {name!r}") for _ in range(n))
+    if len(set(labels)) != len(labels):
+        raise NatNetProtocolError(f"marker set {name!r} lists a marker name twice")
+    return name, labels
+
+
+# -- frames ------------------------------------------------------------------------------------------------
+@dataclass(slots=True)
+class Frame:
+    """A FRAMEOFDATA, indexed: ``markersets`` maps a name to ``(offset of its first x, marker count)``.
+
+    ``labeled`` is a read-only ``LABELED_DTYPE`` view into the payload. ``stamps`` are the high-resolution
+    camera mid-exposure, data received and transmit clock values; ``precision`` the 4.x precision
+    timestamp ``(seconds, fraction)`` or None.
+    """
+
+    frame_number: int
+    markersets: dict[str, tuple[int, int]]
+    labeled: np.ndarray
+    timecode: int
+    subframe: int
+    timestamp: float
+    stamps: tuple[int, int, int]
+    precision: tuple[int, int] | None
+    params: int
+
+
+def _list(cur: _Cursor, sized: bool, what: str) -> tuple[int, int | None]:
+    """A list header: its count, and where it ends when the protocol says (4.1)."""
+    count = cur.count(f"{what} count")
+    if not sized:
+        return count, None
+    size = cur.count(f"{what} byte size")
+    return count, cur.pos + size
+
+
+def _end_list(cur: _Cursor, end: int | None, what: str) -> None:
+    if end is not None and cur.pos != end:
+        raise NatNetProtocolError(f"{what} list ends at offset {cur.pos}, its byte size says {end}")
+
+
+def parse_frame(payload: bytes, version: tuple[int, int]) -> Frame:
+    """Index a FRAMEOFDATA payload of protocol ``version``. Raises :class:`NatNetProtocolError`."""
+    sized = _sized(version)
+    cur = _Cursor(payload)
+    frame_number = cur.i32("frame number")
+    count, end = _list(cur, sized, "marker set")
+    sets: dict[str, tuple[int, int]] = {}
+    for _ in range(count):
+        name = cur.string("marker set name")
+        n = cur.count(f"marker count of {name!r}", _MARKER_SIZE)
+        sets[name] = (cur.pos, n)
+        cur.pos += n * _MARKER_SIZE
+    _end_list(cur, end, "marker set")
+    count, end = _list(cur, sized, "unlabeled marker")
+    cur.skip(count * _MARKER_SIZE, "unlabeled markers")
+    _end_list(cur, end, "unlabeled marker")
+    count, end = _list(cur, sized, "rigid body")
+    cur.skip(count * _RIGID_BODY_SIZE, "rigid bodies")
+    _end_list(cur, end, "rigid body")
+    count, end = _list(cur, sized, "skeleton")
+    for _ in range(count):
+        cur.skip(4, "skeleton id")
+        cur.skip(cur.count("skeleton rigid body count", _RIGID_BODY_SIZE) * _RIGID_BODY_SIZE, "skeleton bodies")
+    _end_list(cur, end, "skeleton")
+    if sized:  # assets (4.1): skipped by their byte size
+        _, end = _list(cur, sized, "asset")
+        cur.pos = end  # type: ignore[assignment]  # sized lists always have an end
+    count, end = _list(cur, sized, "labeled marker")
+    cur.need(count * LABELED_DTYPE.itemsize, "labeled markers")
+    labeled = np.frombuffer(payload, dtype=LABELED_DTYPE, count=count, offset=cur.pos)
+    cur.pos += count * LABELED_DTYPE.itemsize
+    _end_list(cur, end, "labeled marker")
+    for what in ("force plate", "device"):
+        count, end = _list(cur, sized, what)
+        for _ in range(count):
+            cur.skip(4, f"{what} id")
+            for _ in range(cur.count(f"{what} channel count", 4)):
+                cur.skip(cur.count(f"{what} channel frame count", 4) * 4, f"{what} channel data")
+        _end_list(cur, end, what)
+    suffix = _SUFFIX4 if version[0] >= 4 else _SUFFIX3
+    cur.need(suffix.size, "frame suffix")
+    values = suffix.unpack_from(payload, cur.pos)
+    rest = len(payload) - cur.pos - suffix.size
+    if rest not in (0, len(END_OF_DATA)):
+        raise NatNetProtocolError(f"{rest} bytes follow the frame suffix (expected none or a 4-byte end tag)")
+    precision = (int(values[6]), int(values[7])) if version[0] >= 4 else None
+    return Frame(
+        frame_number, sets, labeled, int(values[0]), int(values[1]), float(values[2]),
+        (int(values[3]), int(values[4]), int(values[5])), precision, int(values[-1]),
+    )
+
+
+def markerset_xyz(payload: bytes, offset: int, count: int) -> np.ndarray:
+    """(count, 3) float32 read-only view of a marker set's positions (as :func:`parse_frame` indexed them)."""
+    return np.frombuffer(payload, dtype="<f4", count=count * 3, offset=offset).reshape(count, 3)
+
+
+def _list_bytes(count: int, body: bytes, sized: bool) -> bytes:
+    return (_I32X2.pack(count, len(body)) if sized else _I32.pack(count)) + body
+
+
+def _channels(items: Iterable[tuple[int, Sequence[np.ndarray]]]) -> tuple[int, bytes]:
+    parts, n = [], 0
+    for ident, channels in items:
+        n += 1
+        parts.append(_I32X2.pack(ident, len(channels)))
+        for ch in channels:
+            values = np.asarray(ch, dtype="<f4")
+            parts.append(_I32.pack(len(values)) + values.tobytes())
+    return n, b"".join(parts)
+
+
+def labeled_markers(xyz: np.ndarray, model_id: int = 1, size: float = 0.012) -> np.ndarray:
+    """Labelled-marker records for one marker set: id ``model_id << 16 | k + 1``, OCCLUDED where ``xyz``
+    has a NaN (position sent as 0), else MODEL_SOLVED. ``xyz`` (n, 3) in the stream's units."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    missing = ~np.isfinite(xyz).all(axis=1)
+    out = np.zeros(len(xyz), dtype=LABELED_DTYPE)
+    out["id"] = (model_id << 16) | np.arange(1, len(xyz) + 1)
+    out["xyz"] = np.where(missing[:, None], 0.0, xyz)
+    out["size"] = size
+    out["params"] = np.where(missing, MarkerParams.OCCLUDED | MarkerParams.HAS_MODEL,
+                             MarkerParams.MODEL_SOLVED | MarkerParams.HAS_MODEL)
+    return out
+
+
+def encode_frame(
+    frame_number: int,
+    markersets: Sequence[tuple[str, np.ndarray]],
+    version: tuple[int, int],
+    *,
+    labeled: np.ndarray | None = None,
+    unlabeled: np.ndarray | None = None,
+    rigid_bodies: np.ndarray | None = None,
+    skeletons: Sequence[tuple[int, np.ndarray]] = (),
+    force_plates: Sequence[tuple[int, Sequence[np.ndarray]]] = (),
+    devices: Sequence[tuple[int, Sequence[np.ndarray]]] = (),
+    timestamp: float = 0.0,
+    timecode: tuple[int, int] = (0, 0),
+    stamps: tuple[int, int, int] = (0, 0, 0),
+    precision: tuple[int, int] = (0, 0),
+    params: int = 0,
+    end_tag: bool = True,
+) -> bytes:
+    """A whole FRAMEOFDATA datagram at ``version``.
+
+    Args:
+        markersets: [(name, (n, 3) positions)]; NaN coordinates are sent as float32 NaN.
+        labeled: ``LABELED_DTYPE`` records (see :func:`labeled_markers`); none by default.
+        unlabeled: (n, 3) legacy "other" markers; rigid_bodies: ``RIGID_BODY_DTYPE`` records.
+        skeletons: [(id, ``RIGID_BODY_DTYPE`` records)]; force_plates, devices: [(id, [channel samples])].
+        end_tag: append the 4-byte end-of-data tag libNatNet expects.
+    """
+    sized = _sized(version)
+    ms = b"".join(
+        name.encode("utf-8") + b"\0" + _I32.pack(len(xyz)) + np.asarray(xyz, dtype="<f4").tobytes()
+        for name, xyz in markersets
+    )
+    other = np.zeros((0, 3), "<f4") if unlabeled is None else np.asarray(unlabeled, dtype="<f4")
+    rbs = np.zeros(0, RIGID_BODY_DTYPE) if rigid_bodies is None else np.asarray(rigid_bodies, RIGID_BODY_DTYPE)
+    lab = np.zeros(0, LABELED_DTYPE) if labeled is None else np.asarray(labeled, LABELED_DTYPE)
+    skel = b"".join(_I32X2.pack(i, len(b)) + np.asarray(b, RIGID_BODY_DTYPE).tobytes() for i, b in skeletons)
+    parts = [
+        _I32.pack(frame_number),
+        _list_bytes(len(markersets), ms, sized),
+        _list_bytes(len(other), other.tobytes(), sized),
+        _list_bytes(len(rbs), rbs.tobytes(), sized),
+        _list_bytes(len(skeletons), skel, sized),
+    ]
+    if sized:
+        parts.append(_list_bytes(0, b"", sized))  # assets
+    parts.append(_list_bytes(len(lab), lab.tobytes(), sized))
+    for items in (force_plates, devices):
+        n, body = _channels(items)
+        parts.append(_list_bytes(n, body, sized))
+    if version[0] >= 4:
+        parts.append(_SUFFIX4.pack(timecode[0], timecode[1], timestamp, *stamps, *precision, params))
+    else:
+        parts.append(_SUFFIX3.pack(timecode[0], timecode[1], timestamp, *stamps, params))
+    if end_tag:
+        parts.append(END_OF_DATA)
+    return encode_message(MessageId.FRAMEOFDATA, b"".join(parts))
+
+
+def encode_frame_rate(rate: float) -> bytes:
+    """The NAT_RESPONSE to ``FrameRate``: one float32."""
+    return encode_message(MessageId.RESPONSE, _F32.pack(rate))
+
+
+def decode_frame_rate(payload: bytes) -> float:
+    """The rate in a NAT_RESPONSE to ``FrameRate``; must be 4 bytes holding a positive finite float."""
+    if len(payload) != 4:
+        raise NatNetProtocolError(f"FrameRate response has {len(payload)} bytes, expected 4")
+    (rate,) = _F32.unpack(payload)
+    if not (rate > 0 and np.isfinite(rate)):
+        raise NatNetProtocolError(f"FrameRate response {rate} is not a positive rate")
+    return float(rate)
