@@ -155,3 +155,19 @@ def test_animate_publish_streams_the_frames(take, tmp_path: Path) -> None:
     assert len(got) >= 15 and [m["seq"] for m in got] == sorted(m["seq"] for m in got)
     assert got[-1]["seq"] == 19 and all(m["quality"]["head"] == "synthetic" for m in got)
     assert set(got[0]["fap"]) == set(model.fap_map.numbers)
+
+
+def test_speak_without_espeak_is_one_clear_line(take, tmp_path: Path, monkeypatch, capsys) -> None:
+    from visemespace.daemon.speech import tts
+
+    def missing() -> None:
+        raise tts.TTSError("espeak-ng library not found (test); install the Debian packages espeak-ng and "
+                           "libespeak-ng1")
+
+    monkeypatch.setattr(tts._ENGINE, "load", missing)
+    assert not tts.available()
+    mpath = tmp_path / "m.npz"
+    take[0].save(mpath)
+    assert main(["speak", "hello", "--model", str(mpath), "--out", str(tmp_path / "x.fap")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "libespeak-ng1" in err[0] and not (tmp_path / "x.fap").exists()
