@@ -394,7 +394,7 @@ class ViconSimulator:
                     self.requests += 1
                     client.mode = "prefetch"
                     client.want_next = True
-                elif enum == vc.PING:
+                elif enum == vc.PING and len(client.pings) < 256:  # bounded: a flood is not echoed
                     client.pings.append(value)
                 elif enum == vc.OBJECT_ENUMS:
                     client.wanted = value
