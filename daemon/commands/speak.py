@@ -11,7 +11,8 @@ import logging
 import sys
 from pathlib import Path
 
-from .animate import add_output_arguments, render
+from ..errors import UsageError
+from .animate import add_output_arguments, render, resolve_expressions
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +36,9 @@ def run(args: argparse.Namespace) -> int:
 
     text = sys.stdin.read() if args.text == "-" else args.text
     model = Model.load(args.model)
+    resolve_expressions(model, args.expression)  # bad options fail before anything is written
+    if not args.rate > 0:
+        raise UsageError(f"--rate must be positive, got {args.rate}")
     speech = synthesize(text, voice=args.voice, wpm=args.wpm)
     if args.wav:
         write_wav(args.wav, speech.audio, speech.sample_rate)
