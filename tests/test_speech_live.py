@@ -142,12 +142,16 @@ def test_osc_phonemes_drive_the_published_stream(model: Model) -> None:
     frames: list[dict] = []
     try:
         wait_until(lambda: ready)
-        # wait until the subscription is live, then send an utterance on the sender's own clock (float32)
+        # wait until the subscription is live, then send an utterance 0.3 s ahead in absolute host time
         wait_until(lambda: sub.poll(10))
         client = SimpleUDPClient("127.0.0.1", ready[0].port)
-        t0 = time.time()  # the first event is anchored at its arrival
-        client.send_message("/visemespace/phoneme", ["A:", 0.0, 0.2])
-        client.send_message("/visemespace/phoneme", ["p", 0.2, 0.1])
+        t0 = time.time() + 0.3
+        for name, start, duration in (("A:", t0, 0.2), ("p", t0 + 0.2, 0.1)):
+            m = OscMessageBuilder("/visemespace/phoneme")
+            m.add_arg(name)
+            m.add_arg(start, "d")  # doubles: a float32 cannot hold a Unix time to the millisecond
+            m.add_arg(duration, "d")
+            client.send(m.build())
         client.send_message("/visemespace/phoneme", [1, 2, 3])  # malformed: counted, dropped
 
         def seen_closure() -> bool:
