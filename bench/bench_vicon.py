@@ -10,6 +10,7 @@ driver in push mode reads it; the highest rate with no missing frame is reported
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Iterator
@@ -98,6 +99,7 @@ def main() -> None:
         base = tcp_read_baseline(steady, 20_000)
         row(f"{n} markers ({len(steady)} B/packet) frames/s", rate, "f/s", base, "tcp read")
     print("ServerPush simulator -> driver on loopback, 1 s per rate (17 markers)")
+    logging.getLogger("visemespace").setLevel(logging.ERROR)  # a benchmark entry point: no per-gap warnings
     best = 0.0
     for rate in (250.0, 500.0, 1000.0, 2000.0, 4000.0, 8000.0):
         ok = push_lossless(rate)
