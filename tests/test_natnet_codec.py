@@ -336,8 +336,8 @@ def test_fuzz_driver_counts_every_rejected_datagram(fed_driver, version, message
             assert (frame.valid == np.isfinite(frame.positions).all(axis=1)).all()
     elif message_id == 5:
         assert frame is None and bad in (0, 1)
-        if not bad:
-            assert driver.labels and driver.markerset == "face"
+        if not bad:  # the only marker set of the (perhaps mutated) definition was adopted
+            assert isinstance(driver.markerset, str) and len(set(driver.labels)) == len(driver.labels)
     else:
         assert (frame, bad) == (None, 0)
     try:
