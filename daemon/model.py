@@ -85,13 +85,9 @@ class Model:
             raise ModelError(f"unknown model units {self.units!r}")
         neutral = np.asarray(self.neutral, dtype=np.float64)
         if neutral.shape != (nf, 3) or self.space.dim != 3 * nf:
-            raise ModelError(
-                f"model for {nf} face markers has neutral {neutral.shape} and a {self.space.dim}-D space"
-            )
+            raise ModelError(f"model for {nf} face markers has neutral {neutral.shape} and a {self.space.dim}-D space")
         if self.fap_map.A.shape[1] != self.space.k:
-            raise ModelError(
-                f"FAP map expects {self.fap_map.A.shape[1]} components, space has {self.space.k}"
-            )
+            raise ModelError(f"FAP map expects {self.fap_map.A.shape[1]} components, space has {self.space.k}")
         for fp, label in self.feature_points.items():
             if label not in self.face_labels:
                 raise ModelError(f"feature point {fp} names {label!r}, which is not a face marker")
@@ -148,9 +144,7 @@ class Model:
             problems.append(f"units {layout.units} vs model {self.units}")
         lp = dict(layout.points)
         if lp != dict(self.feature_points):
-            diff = sorted(
-                fp for fp in set(lp) | set(self.feature_points) if lp.get(fp) != self.feature_points.get(fp)
-            )
+            diff = sorted(fp for fp in set(lp) | set(self.feature_points) if lp.get(fp) != self.feature_points.get(fp))
             problems.append(
                 "feature points differ at "
                 + ", ".join(f"{fp} (layout {lp.get(fp)}, model {self.feature_points.get(fp)})" for fp in diff)
@@ -217,9 +211,7 @@ class Model:
             def strs(key: str) -> tuple[str, ...]:
                 return tuple(str(x) for x in data[key].tolist())
 
-            space = VisemeSpace(
-                data["mean"], data["components"], data["eigenvalues"], float(data["total_variance"])
-            )
+            space = VisemeSpace(data["mean"], data["components"], data["eigenvalues"], float(data["total_variance"]))
             fap_map = FapMap(tuple(int(n) for n in data["fap_numbers"]), data["fap_A"], data["fap_b"])
             return cls(
                 labels=strs("labels"),
@@ -277,7 +269,7 @@ class TrainReport:
         return self.eigenvalues / (self.total_variance or 1.0)
 
 
-CHUNK = 65536
+CHUNK = 16384  # frames per training step: small enough to stay in cache
 
 
 class StreamingTrainer:
@@ -370,8 +362,9 @@ def train(
         ModelError / ValueError subclasses with a message naming what is wrong.
     """
     from .fap import build_fap_map, compute_fapu
+    from .neutral import axes_from_layout, axes_from_neutral
     from .pca import fit_space
-    from .stabilise import axes_from_layout, axes_from_neutral, is_degenerate, stabilise_batch
+    from .stabilise import is_degenerate, stabilise_batch
 
     if not recordings:
         raise ModelError("train needs at least one recording")
@@ -383,9 +376,7 @@ def train(
     first = recs[0]
     head_raw, face_raw, span, auto = _neutral_pose(first, idx[0][:nh], idx[0][nh:], layout, neutral)
     if is_degenerate(head_raw):
-        raise ModelError(
-            f"head markers {', '.join(layout.head)} are collinear or coincident in the neutral pose"
-        )
+        raise ModelError(f"head markers {', '.join(layout.head)} are collinear or coincident in the neutral pose")
     c0 = head_raw.mean(axis=0)
     if layout.up is not None and layout.forward is not None:
         axes, axes_source = axes_from_layout(layout.up, layout.forward), "layout"
@@ -411,9 +402,7 @@ def train(
                 progress(trainer.frames, total)
     acc, used = trainer.acc, trainer.used
     if used < 2:
-        raise ModelError(
-            f"only {used} of {total} frames have every marker and a usable head pose: cannot train"
-        )
+        raise ModelError(f"only {used} of {total} frames have every marker and a usable head pose: cannot train")
     space = fit_space(acc, variance=variance, components=components)
     full = np.clip(np.sort(np.linalg.eigvalsh(acc.covariance()))[::-1], 0.0, None)
     fapu, fapu_missing = compute_fapu(neutral_face, points, layout.fapu)

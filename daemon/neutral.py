@@ -6,11 +6,13 @@ head markers, FAPs are displacements from the neutral face markers, and FAPUs ar
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 
 
 class NeutralError(ValueError):
-    """A neutral span that cannot be used."""
+    """A neutral span that cannot be used, or axes that cannot be built."""
 
 
 def parse_span(text: str) -> tuple[float, float]:
@@ -91,3 +93,72 @@ def robust_average(frames: np.ndarray, labels: tuple[str, ...] | None = None) ->
         raise NeutralError(f"marker(s) {', '.join(names)} missing in the whole neutral span")
     out: np.ndarray = np.nanmedian(f, axis=0)
     return out
+
+
+_AXIS = {"x": 0, "y": 1, "z": 2}
+
+
+def axis_vector(spec: str) -> np.ndarray:
+    """``"+z"`` / ``"-y"`` / ``"x"`` -> unit vector (3,)."""
+    s = spec.strip().lower()
+    sign = -1.0 if s.startswith("-") else 1.0
+    name = s.lstrip("+-")
+    if name not in _AXIS:
+        raise NeutralError(f"axis {spec!r} is not one of +x -x +y -y +z -z")
+    v = np.zeros(3)
+    v[_AXIS[name]] = sign
+    return v
+
+
+def axes_from_layout(up: str, forward: str) -> np.ndarray:
+    """MPEG-4 axes from layout ``[axes]``: (3, 3) rows = face left, up, forward in recording coordinates.
+
+    ``left = up x forward`` (right-handed, as MPEG-4 x = left, y = up, z = forward).
+    """
+    u, f = axis_vector(up), axis_vector(forward)
+    if abs(float(u @ f)) > 0.5:
+        raise NeutralError(f"layout axes up={up} and forward={forward} are not perpendicular")
+    return np.stack([np.cross(u, f), u, f])
+
+
+def axes_from_neutral(neutral: np.ndarray, points: Mapping[str, int], head_centroid: np.ndarray) -> np.ndarray:
+    """MPEG-4 axes derived from the neutral face (recording coordinates): (3, 3) rows = left, up, forward.
+
+    Rule: ``left`` = mouth corner 8.3 - 8.4 (else 2.4 - 2.5, else eye 3.5 - 3.6, cheek 5.1 - 5.2 or
+    5.3 - 5.4); ``up`` = head-marker centroid - chin (2.1, else 2.10, else the mean of the face markers),
+    made orthogonal to ``left``; ``forward = left x up``.
+
+    Args:
+        neutral: (n_face, 3) raw neutral face markers.
+        points: feature point -> index into ``neutral``.
+        head_centroid: (3,) centroid of the neutral head markers.
+    """
+    nb = np.asarray(neutral, dtype=np.float64)
+    left = None
+    for a, b in (("8.3", "8.4"), ("2.4", "2.5"), ("3.5", "3.6"), ("5.1", "5.2"), ("5.3", "5.4")):
+        if a in points and b in points:
+            left = nb[points[a]] - nb[points[b]]
+            break
+    if left is None:
+        raise NeutralError(
+            "cannot derive the face's left: the layout needs a left/right pair (8.3+8.4, 2.4+2.5, 3.5+3.6, "
+            "5.1+5.2 or 5.3+5.4) or an [axes] section"
+        )
+    low = None
+    for fp in ("2.1", "2.10"):
+        if fp in points:
+            low = nb[points[fp]]
+            break
+    if low is None:
+        low = nb.mean(axis=0)
+    up = np.asarray(head_centroid, dtype=np.float64) - low
+    nl = float(np.linalg.norm(left))
+    if not nl > 0:
+        raise NeutralError("the neutral face's left and right points coincide: cannot derive axes")
+    left = left / nl
+    up = up - (up @ left) * left
+    nu = float(np.linalg.norm(up))
+    if not nu > 1e-9 * nl:
+        raise NeutralError("the neutral face's up direction is parallel to its left: cannot derive axes")
+    up = up / nu
+    return np.stack([left, up, np.cross(left, up)])

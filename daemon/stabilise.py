@@ -20,7 +20,7 @@ line undetermined; every solver flags it instead of returning a rotation.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -129,15 +129,7 @@ def fit_rigid_centred(
     n33 = -sxx - syy + szz
     # characteristic polynomial lambda^4 + c2 lambda^2 + c1 lambda + c0
     c2 = -2.0 * (
-        sxx * sxx
-        + sxy * sxy
-        + sxz * sxz
-        + syx * syx
-        + syy * syy
-        + syz * syz
-        + szx * szx
-        + szy * szy
-        + szz * szz
+        sxx * sxx + sxy * sxy + sxz * sxz + syx * syx + syy * syy + syz * syz + szx * szx + szy * szy + szz * szz
     )
     det_s = sxx * (syy * szz - syz * szy) - sxy * (syx * szz - syz * szx) + sxz * (syx * szy - syy * szx)
     c1 = -8.0 * det_s
@@ -273,120 +265,126 @@ def kabsch_svd(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 
 def fit_rigid_batch(
-    src: np.ndarray, dst: np.ndarray, valid: np.ndarray | None = None
+    src: np.ndarray, dst: np.ndarray, valid: np.ndarray | None = None, *, method: str = "qcp"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Kabsch by SVD for many frames at once, each with its own set of valid markers.
+    """Rigid fits for many frames at once, each with its own set of valid markers.
+
+    ``method="qcp"`` (default) runs the quaternion solve of :func:`fit_rigid` element-wise over frames
+    (Newton on the characteristic polynomial, adjugate eigenvector) on frame-contiguous arrays: a few
+    hundred vector operations per chunk, far faster than a batched LAPACK call. ``method="svd"`` is the
+    batched Kabsch reference.
 
     Args:
         src: (n, m, 3) moving markers per frame (NaN allowed where not valid).
         dst: (m, 3) fixed targets.
         valid: (n, m) bool; default: finite markers.
     Returns:
-        ``R (n, 3, 3)``, ``t (n, 3)``, ``rms (n,)``, ``ok (n,)`` bool. Frames that are not ok (fewer than 3
-        valid markers or degenerate) get the identity, zero translation and NaN rms.
+        ``R (n, 3, 3)``, ``t (n, 3)``, ``rms (n,)``, ``ok (n,)`` bool with ``R @ src_i + t ~ dst_i``. Frames
+        that are not ok (fewer than 3 valid markers, coincident or collinear) get the identity, zero
+        translation and NaN rms.
     """
     a = np.asarray(src, dtype=np.float64)
     b = np.asarray(dst, dtype=np.float64)
     vmask = np.asarray(np.isfinite(a).all(axis=2) if valid is None else valid, dtype=bool)
-    w = vmask.astype(np.float64)
-    cnt = w.sum(axis=1)
-    a0 = np.where(vmask[:, :, None], a, 0.0)
-    safe = np.maximum(cnt, 1.0)[:, None]
-    ca = (a0 * w[:, :, None]).sum(axis=1) / safe
-    cb = (w @ b) / safe
-    ac = (a0 - ca[:, None, :]) * w[:, :, None]
-    bc = (b[None, :, :] - cb[:, None, :]) * w[:, :, None]
-    h = np.einsum("nmi,nmj->nij", ac, bc)
-    scat = np.einsum("nmi,nmj->nij", ac, ac)
-    tr = np.trace(scat, axis1=1, axis2=2)
-    i2 = 0.5 * (tr * tr - np.sum(scat * scat, axis=(1, 2)))
-    ok = (cnt >= 3) & (tr > 1e-300) & (i2 > DEGENERATE_TOL * tr * tr)
-    h[~ok] = np.eye(3)
-    u, _, vt = np.linalg.svd(h)
-    v = np.swapaxes(vt, 1, 2)
-    ut = np.swapaxes(u, 1, 2)
-    d = np.sign(np.linalg.det(v @ ut))
-    d[d == 0] = 1.0
-    v[:, :, 2] *= d[:, None]
-    r = v @ ut
+    if method not in ("qcp", "svd"):
+        raise StabiliseError(f"unknown method {method!r} (expected 'qcp' or 'svd')")
+    n, m = vmask.shape
+    w = np.ascontiguousarray(vmask.T, dtype=np.float64)  # (m, n)
+    aa = np.ascontiguousarray(a.transpose(1, 2, 0))  # (m, 3, n): frames contiguous for the vector ops
+    aa[~np.broadcast_to(vmask.T[:, None, :], aa.shape)] = 0.0
+    cnt = w.sum(axis=0)
+    inv = 1.0 / np.maximum(cnt, 1.0)
+    ca = aa.sum(axis=0) * inv  # (3, n)
+    cb = (b.T @ w) * inv
+    ac = (aa - ca) * w[:, None, :]
+    bc = (b[:, :, None] - cb) * w[:, None, :]
+    h = np.ascontiguousarray(np.einsum("icn,idn->cdn", ac, bc))  # (3, 3, n): h[c, d] = sum_i a_c b_d
+    scat = np.ascontiguousarray(np.einsum("icn,idn->cdn", ac, ac))
+    ga = scat[0, 0] + scat[1, 1] + scat[2, 2]
+    i2 = (
+        scat[0, 0] * scat[1, 1] - scat[0, 1] ** 2 + scat[0, 0] * scat[2, 2] - scat[0, 2] ** 2
+        + scat[1, 1] * scat[2, 2] - scat[1, 2] ** 2
+    )  # fmt: skip
+    ok = (cnt >= 3) & (ga > 1e-300) & (i2 > DEGENERATE_TOL * ga * ga)
+    gb = np.einsum("icn,icn->n", bc, bc)
+    if method == "qcp":
+        r3, lam = _qcp_rotations(h, ga, gb)
+        r = np.ascontiguousarray(r3.transpose(2, 0, 1))
+        rms = np.sqrt(np.maximum(ga + gb - 2.0 * lam, 0.0) * inv)
+    else:
+        hh = np.where(ok[:, None, None], h.transpose(2, 0, 1), np.eye(3))
+        u, _, vt = np.linalg.svd(hh)
+        v = np.swapaxes(vt, 1, 2)
+        ut = np.swapaxes(u, 1, 2)
+        d = np.sign(np.linalg.det(v @ ut))
+        d[d == 0] = 1.0
+        v[:, :, 2] *= d[:, None]
+        r = v @ ut
+    t = cb.T - (r @ ca.T[:, :, None])[:, :, 0]
+    if method == "svd":
+        fitted = aa.transpose(2, 0, 1) @ r.transpose(0, 2, 1) + t[:, None, :]  # (n, m, 3)
+        diff = (fitted - b[None]) * vmask[:, :, None]
+        rms = np.sqrt(np.sum(diff * diff, axis=(1, 2)) * inv)
     r[~ok] = np.eye(3)
-    t = cb - np.einsum("nij,nj->ni", r, ca)
     t[~ok] = 0.0
-    res = (np.einsum("nij,nmj->nmi", r, a0) + t[:, None, :] - b[None]) * w[:, :, None]
-    rms = np.sqrt(np.sum(res * res, axis=(1, 2)) / safe[:, 0])
     rms[~ok] = np.nan
     return r, t, rms, ok
 
 
-_AXIS = {"x": 0, "y": 1, "z": 2}
-
-
-def axis_vector(spec: str) -> np.ndarray:
-    """``"+z"`` / ``"-y"`` / ``"x"`` -> unit vector (3,)."""
-    s = spec.strip().lower()
-    sign = -1.0 if s.startswith("-") else 1.0
-    name = s.lstrip("+-")
-    if name not in _AXIS:
-        raise StabiliseError(f"axis {spec!r} is not one of +x -x +y -y +z -z")
-    v = np.zeros(3)
-    v[_AXIS[name]] = sign
-    return v
-
-
-def axes_from_layout(up: str, forward: str) -> np.ndarray:
-    """MPEG-4 axes from layout ``[axes]``: (3, 3) rows = face left, up, forward in recording coordinates.
-
-    ``left = up x forward`` (right-handed, as MPEG-4 x = left, y = up, z = forward).
-    """
-    u, f = axis_vector(up), axis_vector(forward)
-    if abs(float(u @ f)) > 0.5:
-        raise StabiliseError(f"layout axes up={up} and forward={forward} are not perpendicular")
-    return np.stack([np.cross(u, f), u, f])
-
-
-def axes_from_neutral(
-    neutral: np.ndarray, points: Mapping[str, int], head_centroid: np.ndarray
-) -> np.ndarray:
-    """MPEG-4 axes derived from the neutral face (recording coordinates): (3, 3) rows = left, up, forward.
-
-    Rule: ``left`` = mouth corner 8.3 - 8.4 (else 2.4 - 2.5, else eye 3.5 - 3.6, cheek 5.1 - 5.2 or
-    5.3 - 5.4); ``up`` = head-marker centroid - chin (2.1, else 2.10, else the mean of the face markers),
-    made orthogonal to ``left``; ``forward = left x up``.
-
-    Args:
-        neutral: (n_face, 3) raw neutral face markers.
-        points: feature point -> index into ``neutral``.
-        head_centroid: (3,) centroid of the neutral head markers.
-    """
-    nb = np.asarray(neutral, dtype=np.float64)
-    left = None
-    for a, b in (("8.3", "8.4"), ("2.4", "2.5"), ("3.5", "3.6"), ("5.1", "5.2"), ("5.3", "5.4")):
-        if a in points and b in points:
-            left = nb[points[a]] - nb[points[b]]
-            break
-    if left is None:
-        raise StabiliseError(
-            "cannot derive the face's left: the layout needs a left/right pair (8.3+8.4, 2.4+2.5, 3.5+3.6, "
-            "5.1+5.2 or 5.3+5.4) or an [axes] section"
-        )
-    low = None
-    for fp in ("2.1", "2.10"):
-        if fp in points:
-            low = nb[points[fp]]
-            break
-    if low is None:
-        low = nb.mean(axis=0)
-    up = np.asarray(head_centroid, dtype=np.float64) - low
-    nl = float(np.linalg.norm(left))
-    if not nl > 0:
-        raise StabiliseError("the neutral face's left and right points coincide: cannot derive axes")
-    left = left / nl
-    up = up - (up @ left) * left
-    nu = float(np.linalg.norm(up))
-    if not nu > 1e-9 * nl:
-        raise StabiliseError("the neutral face's up direction is parallel to its left: cannot derive axes")
-    up = up / nu
-    return np.stack([left, up, np.cross(left, up)])
+def _qcp_rotations(h: np.ndarray, ga: np.ndarray, gb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Element-wise QCP: (3, 3, n) correlations -> ((3, 3, n) rotations, (n,) largest eigenvalues)."""
+    sxx, sxy, sxz = h[0, 0], h[0, 1], h[0, 2]
+    syx, syy, syz = h[1, 0], h[1, 1], h[1, 2]
+    szx, szy, szz = h[2, 0], h[2, 1], h[2, 2]
+    n00, n01, n02, n03 = sxx + syy + szz, syz - szy, szx - sxz, sxy - syx
+    n11, n12, n13 = sxx - syy - szz, sxy + syx, szx + sxz
+    n22, n23, n33 = -sxx + syy - szz, syz + szy, -sxx - syy + szz
+    c2 = -2.0 * np.einsum("cdn,cdn->n", h, h)
+    c1 = -8.0 * (sxx * (syy * szz - syz * szy) - sxy * (syx * szz - syz * szx) + sxz * (syx * szy - syy * szx))
+    d0, d1, d2 = n00 * n11 - n01 * n01, n00 * n12 - n01 * n02, n00 * n13 - n01 * n03
+    d3, d4, d5 = n01 * n12 - n11 * n02, n01 * n13 - n11 * n03, n02 * n13 - n12 * n03
+    e5, e4, e3 = n22 * n33 - n23 * n23, n12 * n33 - n13 * n23, n12 * n23 - n13 * n22
+    e2, e1, e0 = n02 * n33 - n03 * n23, n02 * n23 - n03 * n22, n02 * n13 - n03 * n12
+    c0 = d0 * e5 - d1 * e4 + d2 * e3 + d3 * e2 - d4 * e1 + d5 * e0
+    lam = 0.5 * (ga + gb)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for _ in range(50):
+            l2 = lam * lam
+            step = ((l2 + c2) * l2 + c1 * lam + c0) / ((4.0 * l2 + 2.0 * c2) * lam + c1)
+            step[~np.isfinite(step)] = 0.0
+            lam = lam - step
+            if not np.any(np.abs(step) > 1e-13 * np.abs(lam) + 1e-300):
+                break
+    a00, a11, a22, a33 = n00 - lam, n11 - lam, n22 - lam, n33 - lam
+    s0, s1, s2 = a00 * a11 - n01 * n01, a00 * n12 - n01 * n02, a00 * n13 - n01 * n03
+    s3, s4, s5 = n01 * n12 - a11 * n02, n01 * n13 - a11 * n03, n02 * n13 - n12 * n03
+    k5, k4, k3 = a22 * a33 - n23 * n23, n12 * a33 - n13 * n23, n12 * n23 - n13 * a22
+    k2, k1, k0 = n02 * a33 - n03 * n23, n02 * n23 - n03 * a22, n02 * n13 - n03 * n12
+    j = (
+        (a11 * k5 - n12 * k4 + n13 * k3, -n01 * k5 + n02 * k4 - n03 * k3,
+         n13 * s5 - n23 * s4 + a33 * s3, -n12 * s5 + a22 * s4 - n23 * s3),
+        (-n01 * k5 + n12 * k2 - n13 * k1, a00 * k5 - n02 * k2 + n03 * k1,
+         -n03 * s5 + n23 * s2 - a33 * s1, n02 * s5 - a22 * s2 + n23 * s1),
+        (n01 * k4 - a11 * k2 + n13 * k0, -a00 * k4 + n01 * k2 - n03 * k0,
+         n03 * s4 - n13 * s2 + a33 * s0, -n02 * s4 + n12 * s2 - n23 * s0),
+        (-n01 * k3 + a11 * k1 - n12 * k0, a00 * k3 - n01 * k1 + n02 * k0,
+         -n03 * s3 + n13 * s1 - n23 * s0, n02 * s3 - n12 * s1 + a22 * s0),
+    )  # row i of adj(N - lam I), proportional to q_i q  # fmt: skip
+    best = np.argmax(np.abs(np.stack([j[0][0], j[1][1], j[2][2], j[3][3]])), axis=0)
+    qw, qx, qy, qz = (np.choose(best, [j[0][c], j[1][c], j[2][c], j[3][c]]) for c in range(4))
+    qn = qw * qw + qx * qx + qy * qy + qz * qz
+    s = 2.0 / np.where(qn > 0, qn, 1.0)
+    r = np.empty((3, 3) + lam.shape)
+    r[0, 0] = 1.0 - s * (qy * qy + qz * qz)
+    r[0, 1] = s * (qx * qy - qw * qz)
+    r[0, 2] = s * (qx * qz + qw * qy)
+    r[1, 0] = s * (qx * qy + qw * qz)
+    r[1, 1] = 1.0 - s * (qx * qx + qz * qz)
+    r[1, 2] = s * (qy * qz - qw * qx)
+    r[2, 0] = s * (qx * qz - qw * qy)
+    r[2, 1] = s * (qy * qz + qw * qx)
+    r[2, 2] = 1.0 - s * (qx * qx + qy * qy)
+    return r, lam
 
 
 def stabilise_batch(
@@ -401,6 +399,6 @@ def stabilise_batch(
         ``(stabilised face (n, n_face, 3), head rms (n,), ok (n,))``; frames that are not ok are NaN.
     """
     r, t, rms, ok = fit_rigid_batch(head, head_neutral)
-    out = np.einsum("nij,nmj->nmi", r, face) + t[:, None, :]
+    out = face @ r.transpose(0, 2, 1) + t[:, None, :]
     out[~ok] = np.nan
     return out, rms, ok

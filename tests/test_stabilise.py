@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from visemespace.daemon.neutral import NeutralError, axes_from_layout, axes_from_neutral
 from visemespace.daemon.stabilise import (
     StabiliseError,
-    axes_from_layout,
-    axes_from_neutral,
     fit_rigid,
     fit_rigid_batch,
     is_degenerate,
@@ -93,7 +92,8 @@ def test_degenerate_input_is_flagged(pts: list[list[float]]) -> None:
     assert not ok[0] and np.isnan(rms[0])
 
 
-def test_batch_matches_single_with_masks() -> None:
+@pytest.mark.parametrize("method", ["qcp", "svd"])
+def test_batch_matches_single_with_masks(method: str) -> None:
     rng = np.random.default_rng(11)
     n, m = 40, 5
     dst = rng.normal(size=(m, 3)) * 50
@@ -102,7 +102,7 @@ def test_batch_matches_single_with_masks() -> None:
     src += rng.normal(size=src.shape) * 0.1
     valid = rng.random((n, m)) > 0.25
     src[~valid] = np.nan
-    r, t, rms, ok = fit_rigid_batch(src, dst)
+    r, t, rms, ok = fit_rigid_batch(src, dst, method=method)
     for i in range(n):
         keep = valid[i]
         single = fit_rigid(src[i, keep].tolist(), dst[keep].tolist())
@@ -123,7 +123,7 @@ def test_stabilise_batch_removes_head_motion() -> None:
     head = np.einsum("nij,mj->nmi", rots, head0) + trans[:, None]
     face = np.einsum("nij,mj->nmi", rots, face0) + trans[:, None]
     out, rms, ok = stabilise_batch(head, face, head0)
-    assert ok.all() and rms.max() < 1e-9
+    assert ok.all() and rms.max() < 1e-4  # rms from the eigenvalue: a sqrt(eps) * scale floor
     assert np.abs(out - face0).max() < 1e-9
 
 
@@ -132,9 +132,9 @@ def test_axes_from_layout() -> None:
     assert np.allclose(m, [[1, 0, 0], [0, 0, 1], [0, -1, 0]])
     assert np.allclose(axes_from_layout("+y", "+z"), np.eye(3))
     assert np.linalg.det(axes_from_layout("-x", "+y")) == pytest.approx(1.0)
-    with pytest.raises(StabiliseError):
+    with pytest.raises(NeutralError):
         axes_from_layout("+y", "-y")
-    with pytest.raises(StabiliseError):
+    with pytest.raises(NeutralError):
         axes_from_layout("+w", "+y")
 
 
@@ -147,5 +147,5 @@ def test_axes_from_neutral_recover_a_turned_face() -> None:
     axes = axes_from_neutral(face @ rot.T, pts, rot @ head_c)
     # rows are the face's left, up, forward in recording coordinates: the columns of rot
     assert np.abs(axes - rot.T).max() < 1e-12
-    with pytest.raises(StabiliseError):
+    with pytest.raises(NeutralError):
         axes_from_neutral(face, {"2.1": 2}, head_c)
