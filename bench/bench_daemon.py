@@ -234,24 +234,33 @@ def main() -> None:
     print(f"  model: {len(model.labels)} markers, K={model.space.k}, {len(model.fap_map.numbers)} FAPs; "
           "source -> child (relay | daemon) -> subscriber, one host")
 
-    print("  latency, OSC source -> ZMQ subscriber (ms):")
-    for rate, seconds in ((120.0, 5.0), (1000.0, 4.0)):
-        res = {m: osc_run(m, rate, seconds, model_path, rec) for m in ("relay", "daemon")}
-        (bl, _, _), (dl, _, dn) = res["relay"], res["daemon"]
-        bp = [x * 1000 for x in percentiles(bl, (50, 99))]
-        dp = [x * 1000 for x in percentiles(dl, (50, 99))]
-        row(f"{rate:g} Hz p50 ({len(dl)}/{dn} frames)", dp[0], "ms", bp[0], "relay")
-        row(f"{rate:g} Hz p99", dp[1], "ms", bp[1], "relay")
+    reps = 3
+    print(f"  latency, OSC source -> ZMQ subscriber (ms), median of {reps} alternating runs:")
+    for rate, seconds in ((120.0, 4.0), (1000.0, 3.0)):
+        runs: dict[str, list[list[float]]] = {"relay": [], "daemon": []}
+        got = sent = 0
+        for _ in range(reps):
+            for m in ("relay", "daemon"):
+                lat, _, n = osc_run(m, rate, seconds, model_path, rec)
+                runs[m].append([x * 1000 for x in percentiles(lat, (50, 99))])
+                if m == "daemon":
+                    got, sent = got + len(lat), sent + n
+        med = {m: np.median(np.array(v), axis=0).tolist() for m, v in runs.items()}
+        row(f"{rate:g} Hz p50 ({got}/{sent} frames arrived)", med["daemon"][0], "ms", med["relay"][0], "relay")
+        row(f"{rate:g} Hz p99", med["daemon"][1], "ms", med["relay"][1], "relay")
 
-    print("  CPU per frame at 250 Hz (child user+system):")
-    res = {m: osc_run(m, 250.0, 4.0, model_path, rec) for m in ("relay", "daemon")}
-    row("daemon CPU per frame", res["daemon"][1] / res["daemon"][2] * 1e6, "us",
-        res["relay"][1] / res["relay"][2] * 1e6, "relay")
+    print(f"  CPU per frame at 250 Hz (child user+system), median of {reps}:")
+    cpu: dict[str, list[float]] = {"relay": [], "daemon": []}
+    for _ in range(reps):
+        for m in ("relay", "daemon"):
+            _, c, n = osc_run(m, 250.0, 3.0, model_path, rec)
+            cpu[m].append(c / n * 1e6)
+    row("daemon CPU per frame", float(np.median(cpu["daemon"])), "us", float(np.median(cpu["relay"])), "relay")
 
     print("  highest lossless rate, Vicon ServerPush (simulator replaying the take faster):")
     best = {"relay": 0.0, "daemon": 0.0}
     for mode in ("relay", "daemon"):
-        for speed in (16.0, 50.0, 100.0, 200.0, 400.0):
+        for speed in (16.0, 33.0, 50.0, 100.0, 200.0, 400.0):
             ok, delivered = push_run(mode, speed, 2.0, model_path, rec)
             print(f"    {mode:<6} offered {60 * speed:8.0f} Hz: delivered {delivered:8.0f}/s "
                   f"{'lossless' if ok else 'LOSS or behind'}", flush=True)

@@ -24,6 +24,7 @@ path = "captures/"
 hold_time = 0.5
 overload = "keep"        # keep | drop-oldest
 queue = 65536
+switch_interval = 0.0005 # thread switch interval while running (0: Python's default 5 ms)
 ```
 
 A section that is absent takes its defaults: ZMQ and control on their default endpoints, no OSC, no
@@ -122,6 +123,10 @@ class RecordConfig:
 class PipelineConfig:
     """``[pipeline]``: head-hold time, overload policy and queue size between capture and worker.
 
+    ``switch_interval``: the interpreter's thread switch interval the running service sets (seconds; 0:
+    leave it). Python's default 5 ms lets the worker hold the GIL for up to 5 ms while the capture thread
+    waits to deliver a frame; 0.5 ms cut the 1 kHz end-to-end p50 several-fold in ``bench_daemon``.
+
     ``keep``: a large queue; capture never waits, and a frame arriving at a full queue is dropped and
     counted (``queue_full``). ``drop-oldest``: a short queue; the oldest waiting frame makes room and is
     counted (``dropped``), so latency stays bounded under overload.
@@ -130,6 +135,7 @@ class PipelineConfig:
     hold_time: float = 0.5
     overload: str = "keep"
     queue: int = 0  # 0: the policy's default
+    switch_interval: float = 0.0005
 
     @property
     def queue_size(self) -> int:
@@ -273,6 +279,8 @@ def validate(cfg: Config) -> None:
         )
     if cfg.pipeline.queue < 0:
         raise ConfigError(f"pipeline.queue must be >= 0, got {cfg.pipeline.queue}")
+    if not 0 <= cfg.pipeline.switch_interval <= 0.1:
+        raise ConfigError(f"pipeline.switch_interval must be 0..0.1 s, got {cfg.pipeline.switch_interval}")
     if cfg.pipeline.hold_time < 0:
         raise ConfigError(f"pipeline.hold_time must be >= 0, got {cfg.pipeline.hold_time}")
     if cfg.osc.style not in OSC_STYLES:

@@ -19,9 +19,10 @@ every socket (linger 0). ``request_stop()`` only sets a flag: safe from a signal
 from __future__ import annotations
 
 import logging
+import queue
+import sys
 import threading
 import time
-from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -50,44 +51,56 @@ class ServiceError(ValueError):
 
 
 class FrameQueue:
-    """The bounded hand-over between capture and worker (a deque under one condition variable)."""
+    """The bounded hand-over between capture and worker (a C ``SimpleQueue``: no Python-level locking).
+
+    One producer (capture) and one consumer (worker). ``put`` never blocks: at ``maxsize`` it drops the
+    oldest frame (``drop-oldest``, counted in ``dropped``) or the new one (``keep``, counted in ``full``).
+    """
+
+    _WAKE = None  # a wake-up marker (never a frame)
 
     def __init__(self, maxsize: int, policy: str) -> None:
         self.maxsize = maxsize
         self.drop_oldest = policy == "drop-oldest"
-        self._q: deque[MarkerFrame] = deque()
-        self._cond = threading.Condition()
+        self._q: queue.SimpleQueue[MarkerFrame | None] = queue.SimpleQueue()
         self.dropped = 0
         self.full = 0
 
     def put(self, frame: MarkerFrame) -> None:
-        with self._cond:
-            q = self._q
-            if len(q) >= self.maxsize:
-                if self.drop_oldest:
-                    q.popleft()
+        q = self._q
+        if q.qsize() >= self.maxsize:
+            if not self.drop_oldest:
+                self.full += 1
+                return
+            try:
+                if q.get_nowait() is not None:
                     self.dropped += 1
-                else:
-                    self.full += 1
-                    return
-            q.append(frame)
-            self._cond.notify()
+            except queue.Empty:
+                pass
+        q.put(frame)
 
     def get_all(self, timeout: float) -> list[MarkerFrame]:
         """Every waiting frame (oldest first), waiting up to ``timeout`` for the first."""
-        with self._cond:
-            if not self._q:
-                self._cond.wait(timeout)
-            out = list(self._q)
-            self._q.clear()
-            return out
+        q = self._q
+        try:
+            first = q.get(timeout=timeout)
+        except queue.Empty:
+            return []
+        out = [first] if first is not None else []
+        while True:
+            try:
+                item = q.get_nowait()
+            except queue.Empty:
+                return out
+            if item is not None:
+                out.append(item)
 
     def wake(self) -> None:
-        with self._cond:
-            self._cond.notify_all()
+        """Make a waiting ``get_all`` return now."""
+        self._q.put(self._WAKE)
 
     def __len__(self) -> int:
-        return len(self._q)
+        return self._q.qsize()
 
 
 def journal_path(where: Path, now: float | None = None) -> Path:
@@ -151,6 +164,7 @@ class Service:
         self._pub_stats: dict[str, int] = {}
         self._started = False
         self.failure: str | None = None
+        self._old_switch: float | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------------------
     def start(self) -> Service:
@@ -158,6 +172,10 @@ class Service:
         if self._started:
             raise RuntimeError("service already started")
         self._started = True
+        swi = self.config.pipeline.switch_interval
+        if swi > 0:
+            self._old_switch = sys.getswitchinterval()
+            sys.setswitchinterval(swi)
         try:
             self._start_thread("visemespace-worker", self._worker_main)
             if self.config.control.enabled:
@@ -217,6 +235,9 @@ class Service:
                       ", ".join(t.name for t in self._threads if t.is_alive()))
         self.notifier.stopping()
         self.notifier.close()
+        if self._old_switch is not None:
+            sys.setswitchinterval(self._old_switch)
+            self._old_switch = None
         if self._own_context:
             self.context.destroy(linger=0)
         return done
@@ -233,7 +254,7 @@ class Service:
         c = self.counters
         driver = self.driver
         journal = self.journal
-        queue = self.queue
+        frames_q = self.queue
         stop = self._stop
         last = time.monotonic()
         stalled = False
@@ -282,7 +303,7 @@ class Service:
                     if journal.rate is None and driver.rate:
                         journal.rate = driver.rate
                     journal.append(frame)
-                queue.put(frame)
+                frames_q.put(frame)
         except BaseException as exc:  # pragma: no cover - reported, then the service stops
             log.exception("capture thread failed")
             errors.append(exc)
@@ -330,11 +351,11 @@ class Service:
         mask = len(lat) - 1
         next_status = time.monotonic() + STATUS_INTERVAL
         last_t = -np.inf
-        queue = self.queue
+        frames_q = self.queue
         process = pipeline.process
         publish = pubs.frame
         while True:
-            frames = queue.get_all(0.1)
+            frames = frames_q.get_all(0.1)
             for frame in frames:
                 pos = labelmap.apply(frame)
                 t = frame.t_source if frame.t_source is not None else frame.t_recv
@@ -377,8 +398,8 @@ class Service:
             now = time.monotonic()
             if now >= next_status:
                 next_status = now + STATUS_INTERVAL
-                c.queue_dropped = queue.dropped
-                c.queue_full = queue.full
+                c.queue_dropped = frames_q.dropped
+                c.queue_full = frames_q.full
                 pub_stats = pubs.stats()
                 status = status_message(self, pub_stats)
                 with self._lock:
@@ -387,7 +408,7 @@ class Service:
                 self.notifier.status(f"{status['rate_in']:.0f} frames/s in, {c.frames_out} out, "
                                      f"source {status['source']['state']}")
             self.notifier.watchdog(now)
-            if self._stop.is_set() and self._capture_done.is_set() and not len(queue):
+            if self._stop.is_set() and self._capture_done.is_set() and not len(frames_q):
                 break
 
     def _take_swap(self) -> Model | None:

@@ -96,6 +96,7 @@ def test_enabled_false_switches_a_section_off(tmp_path: Path) -> None:
         ("[publish.zmq]\nendpoint = 'localhost:5570'\n", r"ZeroMQ endpoint"),
         ("[pipeline]\noverload = 'block'\n", r"overload must be one of keep, drop-oldest"),
         ("[pipeline]\nhold_time = 'long'\n", r"hold_time must be a number"),
+        ("[pipeline]\nswitch_interval = 1\n", r"switch_interval must be 0..0.1 s"),
         ("[model]\npath = 3\n", r"model.path must be a non-empty path"),
         ("[publish.fap]\nfps = 25\n", r"needs path"),
         ("[record]\nenabled = 1\n", r"record.enabled must be true or false"),

@@ -258,6 +258,19 @@ def test_frame_queue_policies() -> None:
     assert k.get_all(0.01) == []
 
 
+def test_switch_interval_is_set_while_running_and_restored() -> None:
+    import sys
+
+    before = sys.getswitchinterval()
+    svc = Service(make_config(pipeline=PipelineConfig(switch_interval=0.001)), model=animface_model(),
+                  driver=ListDriver(("a",), np.zeros((1, 1, 3)))).start()
+    try:
+        assert sys.getswitchinterval() == pytest.approx(0.001)
+    finally:
+        svc.stop()
+    assert sys.getswitchinterval() == before
+
+
 def test_journal_path_naming(tmp_path: Path) -> None:
     assert journal_path(tmp_path / "x.vsj") == tmp_path / "x.vsj"
     p = journal_path(tmp_path, now=0.0)
