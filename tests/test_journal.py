@@ -220,3 +220,20 @@ def test_kill_9_loses_at_most_half_a_second(tmp_path: Path) -> None:
     np.testing.assert_array_equal(rec.positions[:, 0, 0], np.arange(rec.n_frames))
     last_recv = blocks[-1].t_recv[-1]
     assert killed_at - last_recv <= 0.5, f"{killed_at - last_recv:.3f} s of frames lost"
+
+
+def test_journal_converts_to_c3d_and_back(tmp_path: Path) -> None:
+    from visemespace.drivers.recordings import save_recording
+
+    path = tmp_path / "k.vsj"
+    frames = _frames(30)
+    with JournalWriter(path, units="mm", rate=120.0) as w:
+        for f in frames:
+            w.append(f)
+    rec = load_recording(path)
+    out = save_recording(rec, tmp_path / "k.c3d")
+    back = load_recording(out)
+    assert back.labels == LABELS and back.n_frames == 30 and back.rate == pytest.approx(120.0)
+    finite = np.isfinite(rec.positions)
+    np.testing.assert_allclose(back.positions[finite], rec.positions[finite], atol=1e-3)
+    assert np.isnan(back.positions[~finite]).all()

@@ -236,3 +236,20 @@ def test_publishers_all_at_once(tmp_path: Path, ctx: zmq.Context) -> None:
     header, _, values = _read_fap(tmp_path / "a.fap")
     assert header[2:] == ["250", "2"] and values[1] == [1, 1]
     assert struct.calcsize(">i") == 4
+
+
+def test_streamed_fap_file_reads_with_the_core_reader(tmp_path: Path) -> None:
+    from visemespace.daemon.fapfile import read_fap, write_fap
+
+    w = FapStreamWriter(tmp_path / "s.fap", 60.0)
+    values = np.arange(10 * len(NUMBERS)).reshape(10, len(NUMBERS)) - 50
+    for row in values.tolist():
+        w.write(NUMBERS, row)
+    w.close()
+    fps, frames, mask, got = read_fap(tmp_path / "s.fap")
+    assert fps == 60.0 and frames.tolist() == list(range(10))
+    np.testing.assert_array_equal(got[:, np.array(NUMBERS) - 1], values)
+    assert mask.sum(axis=1).tolist() == [len(NUMBERS)] * 10
+    # the same frames through the core's batch writer give the same lines after the header
+    write_fap(tmp_path / "b.fap", NUMBERS, values, 60.0, name="s")
+    assert (tmp_path / "s.fap").read_text().splitlines()[1:] == (tmp_path / "b.fap").read_text().splitlines()[1:]
