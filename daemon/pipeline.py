@@ -72,10 +72,13 @@ class Pipeline:
         self._dc, (self._bx, self._by, self._bz), self._gb = centre_target(self._dst)
         self._T = np.ascontiguousarray(sp.components)
         self._mu = sp.mean
-        self._A = model.fap_map.A
-        self._b = model.fap_map.b
+        # FAPs as one product: [A | b] @ [e, 1]
+        self._ab = np.ascontiguousarray(np.hstack([model.fap_map.A, model.fap_map.b[:, None]]))
+        self._ebuf = np.zeros(sp.k + 1)
+        self._ebuf[sp.k] = 1.0
         self._hom = np.ones((self._nf, 4))
-        self._g = np.zeros((4, 3))
+        self._g = np.zeros((4, 3))  # [R^T; t]: stabilised = [x, 1] @ g
+        self._gflat = self._g.reshape(-1)
         self._s = np.zeros((self._nf, 3))
         self._d = self._s.reshape(-1)
         self._dm = np.zeros(sp.dim)
@@ -86,7 +89,7 @@ class Pipeline:
         self._fill_cache: dict[bytes, tuple[np.ndarray, np.ndarray, tuple[str, ...]]] = {}
         self._result = FrameResult(
             faps=np.zeros(len(model.fap_map.numbers), dtype=np.int32),
-            pcs=np.zeros(sp.k),
+            pcs=self._ebuf[: sp.k],
             head="lost",
             filled=(),
             residual=math.nan,
@@ -116,10 +119,9 @@ class Pipeline:
             keep = [i for i, p in enumerate(head) if p[0] == p[0] and p[1] == p[1] and p[2] == p[2]]
             if 3 <= len(keep) < nh:
                 fit = fit_rigid([head[i] for i in keep], [self._dst[i] for i in keep])
-        g = self._g
         if fit is not None:
             r, tr, rms = fit
-            g[:] = ((r[0], r[3], r[6]), (r[1], r[4], r[7]), (r[2], r[5], r[8]), tr)
+            self._gflat[:] = (r[0], r[3], r[6], r[1], r[4], r[7], r[2], r[5], r[8], tr[0], tr[1], tr[2])
             self._have_pose = True
             self._last_ok_t = t
             res.head = "ok"
@@ -136,7 +138,7 @@ class Pipeline:
             res.residual = math.nan
             return res
         self._hom[:, :3] = positions[nh : self._nl]
-        np.dot(self._hom, g, out=self._s)
+        np.dot(self._hom, self._g, out=self._s)
         dm = self._dm
         np.subtract(self._d, self._mu, out=dm)
         e = res.pcs
@@ -147,8 +149,7 @@ class Pipeline:
             res.filled = ()
         else:
             self._fill(res)
-        np.dot(self._A, e, out=self._f)
-        self._f += self._b
+        np.dot(self._ab, self._ebuf, out=self._f)
         np.rint(self._f, out=res.faps, casting="unsafe")
         return res
 
