@@ -129,7 +129,9 @@ def test_a_stalled_subscriber_does_not_affect_capture_or_other_subscribers() -> 
     reps = total // rec.n_frames + 1
     positions = np.concatenate([rec.positions] * reps)[:total]
     driver = ListDriver(rec.labels, positions, np.arange(total) / 1000.0, pace=1000.0)
-    cfg = make_config(zmq=ZmqConfig(endpoint="tcp://127.0.0.1:0", hwm=100, sndbuf=8192))
+    # the stalled subscriber can hold about hwm + its rcvhwm + a few kernel-buffered messages, far fewer
+    # than `total`; the reader may fall up to hwm (1 s) behind before PUB would drop for it too
+    cfg = make_config(zmq=ZmqConfig(endpoint="tcp://127.0.0.1:0", hwm=1000, sndbuf=8192))
     svc = Service(cfg, model=animface_model(), driver=driver).start()
     try:
         ep = svc.endpoints["zmq"]
