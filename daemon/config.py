@@ -36,6 +36,7 @@ file.
 from __future__ import annotations
 
 import dataclasses
+import time
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
@@ -322,3 +323,11 @@ def load_config(path: str | Path) -> Config:
         return parse_config(data, p.resolve().parent, p)
     except ConfigError as exc:
         raise ConfigError(f"{p}: {exc}") from None
+
+
+def journal_path(where: Path, now: float | None = None) -> Path:
+    """``where`` itself for a ``.vsj`` path, else ``where/capture-YYYYmmdd-HHMMSS.vsj``."""
+    if where.suffix.lower() == ".vsj":
+        return where
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(now))
+    return where / f"capture-{stamp}.vsj"

@@ -23,7 +23,6 @@ import queue
 import sys
 import threading
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -31,7 +30,7 @@ import zmq
 
 from ..drivers import Driver, MarkerFrame, open_source
 from ..drivers.recordings.journal import JournalWriter
-from .config import Config
+from .config import Config, journal_path
 from .control import ControlServer, NeutralRequest, ServiceCounters, status_message
 from .labelmap import LabelMap
 from .model import Model, ModelError, model_units_to_mm
@@ -101,14 +100,6 @@ class FrameQueue:
 
     def __len__(self) -> int:
         return self._q.qsize()
-
-
-def journal_path(where: Path, now: float | None = None) -> Path:
-    """``where`` itself for a ``.vsj`` path, else ``where/capture-YYYYmmdd-HHMMSS.vsj``."""
-    if where.suffix.lower() == ".vsj":
-        return where
-    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(now))
-    return where / f"capture-{stamp}.vsj"
 
 
 class Service:

@@ -13,11 +13,11 @@ import pytest
 from conftest import SHARED_DATA, wait_until
 
 from visemespace.daemon.client import FapFrame, StatusMessage, Subscriber
-from visemespace.daemon.config import Config, ControlConfig, PipelineConfig, RecordConfig, ZmqConfig
+from visemespace.daemon.config import Config, ControlConfig, PipelineConfig, RecordConfig, ZmqConfig, journal_path
 from visemespace.daemon.layout import load_layout
 from visemespace.daemon.model import Model, train
 from visemespace.daemon.pipeline import Pipeline
-from visemespace.daemon.service import FrameQueue, Service, ServiceError, journal_path
+from visemespace.daemon.service import FrameQueue, Service, ServiceError
 from visemespace.drivers import Driver, MarkerFrame, SourceURL
 from visemespace.drivers.recordings import Recording, load_recording
 from visemespace.drivers.recordings.journal import read_journal
