@@ -36,6 +36,7 @@ file.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 import tomllib
 from collections.abc import Mapping
@@ -203,7 +204,7 @@ def _convert(where: str, key: str, value: Any, default: Any, base: Path, section
         if not isinstance(value, str) or not value:
             raise ConfigError(f"{name} must be a non-empty path string, got {value!r}")
         p = Path(value).expanduser()
-        return p if p.is_absolute() else (base / p)
+        return p if p.is_absolute() else Path(os.path.normpath(base / p))
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise ConfigError(f"{name} must be true or false, got {value!r}")
@@ -246,7 +247,7 @@ def resolve_file_url(url: str, base: Path) -> str:
     path, sep, query = rest.partition("?")
     if not path or Path(path).is_absolute():
         return url
-    return f"file://{(base / path).as_posix()}{sep}{query}"
+    return f"file://{Path(os.path.normpath(base / path)).as_posix()}{sep}{query}"
 
 
 def parse_config(data: Mapping[str, Any], base: Path, path: Path | None = None) -> Config:
