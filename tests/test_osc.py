@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import socket
 import struct
+import threading
 
 import numpy as np
 import pytest
@@ -319,3 +320,12 @@ def test_simulator_outage_and_subject(driver):
                        options=ReplayOptions(realtime=False, faults=Faults(disconnect_every=0.1)))
     sim.serve_forever()
     assert sim.finished and sim.sent + sim.suppressed == 30 and sim.suppressed >= 20
+
+
+def test_close_from_another_thread_ends_a_blocked_read(driver):
+    result: list[object] = []
+    thread = threading.Thread(target=lambda: result.append(driver.read(30.0)))
+    thread.start()
+    driver.close()
+    thread.join(timeout=5)
+    assert not thread.is_alive() and result == [None]

@@ -338,3 +338,17 @@ def test_simulator_rejects_network_options_and_outage():
     finally:
         sim.stop()
     assert sim.finished and sim.sent + sim.suppressed + sim.overruns == 30 and sim.suppressed >= 20
+
+
+def test_a_vanished_line_is_retried_without_raising(pty_pair):
+    master, path = pty_pair
+    driver = open_source(f"serial:{path}?request=0")
+    driver.open()
+    try:
+        os.write(master, b"\x00" + encode_labels(("a",), 1) + encode_frame(1, 1, np.zeros((1, 3))))
+        assert driver.read(5.0) is not None
+        os.close(master)  # the device goes away: the read fails, then reopening fails (retried with backoff)
+        wait_until(lambda: driver.read(0.05) is None and driver.stats.connect_failures >= 1, timeout=10)
+        assert not driver.connected
+    finally:
+        driver.close()
