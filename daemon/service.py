@@ -403,19 +403,19 @@ class Service:
                 break
 
     def _take_swap(self) -> Model | None:
+        """The model to run from the next frame on: a reloaded one, a re-taken neutral, or both."""
         with self._lock:
             pending = self._pending_model
             self._pending_model = None
+        model = pending[0] if pending is not None else None
         req = self._neutral
         if req is not None and req.done_collecting():
             self._neutral = None
-            new = req.finish(self.model)
-            if new is not None and pending is None:
-                return new
-        if pending is None:
-            return None
-        model, event = pending
-        event.set()
+            retaken = req.finish(model or self.model)
+            if retaken is not None:
+                model = retaken
+        if pending is not None:
+            pending[1].set()
         return model
 
     # -- control-plane operations (called from the control thread) ---------------------------------------
