@@ -361,70 +361,127 @@ class Frame:
     params: int
 
 
-def _list(cur: _Cursor, sized: bool, what: str) -> tuple[int, int | None]:
-    """A list header: its count, and where it ends when the protocol says (4.1)."""
-    count = cur.count(f"{what} count")
-    if not sized:
-        return count, None
-    size = cur.count(f"{what} byte size")
-    return count, cur.pos + size
+def _bad(what: str, pos: int) -> NatNetProtocolError:
+    return NatNetProtocolError(f"{what} at offset {pos}")
 
 
-def _end_list(cur: _Cursor, end: int | None, what: str) -> None:
-    if end is not None and cur.pos != end:
-        raise NatNetProtocolError(f"{what} list ends at offset {cur.pos}, its byte size says {end}")
+def _fixed_list(p: bytes, pos: int, sized: bool, item: int, what: str) -> tuple[int, int]:
+    """A list of ``item``-byte records at ``pos``: (count, offset after it)."""
+    if sized:
+        count, size = _I32X2.unpack_from(p, pos)
+        pos += 8
+        if count < 0 or size != count * item:
+            raise _bad(f"{what} list of {count} records says {size} bytes ({item} each)", pos)
+    else:
+        (count,) = _I32.unpack_from(p, pos)
+        pos += 4
+        if count < 0:
+            raise _bad(f"{what} count {count}", pos)
+    end = pos + count * item
+    if end > len(p):
+        raise _bad(f"{count} {what} records run past the end", pos)
+    return count, end
+
+
+def _sized_skip(p: bytes, pos: int, what: str) -> int:
+    """Skip a 4.1 list by its byte size: the offset after it."""
+    count, size = _I32X2.unpack_from(p, pos)
+    pos += 8
+    if count < 0 or size < 0 or pos + size > len(p):
+        raise _bad(f"{what} list of {count} says {size} bytes", pos)
+    return pos + size
+
+
+def _skip_channels(p: bytes, pos: int, what: str) -> int:
+    """Skip a 3.x/4.0 force plate or device list: id, channel count, per channel frame count + floats."""
+    (count,) = _I32.unpack_from(p, pos)
+    pos += 4
+    if count < 0 or count > len(p):
+        raise _bad(f"{what} count {count}", pos)
+    for _ in range(count):
+        _, channels = _I32X2.unpack_from(p, pos)
+        pos += 8
+        if channels < 0 or channels > len(p):
+            raise _bad(f"{what} channel count {channels}", pos)
+        for _ in range(channels):
+            (frames,) = _I32.unpack_from(p, pos)
+            pos += 4 + 4 * frames
+            if frames < 0 or pos > len(p):
+                raise _bad(f"{what} channel of {frames} samples", pos)
+    return pos
 
 
 def parse_frame(payload: bytes, version: tuple[int, int]) -> Frame:
-    """Index a FRAMEOFDATA payload of protocol ``version``. Raises :class:`NatNetProtocolError`."""
-    sized = _sized(version)
-    cur = _Cursor(payload)
-    frame_number = cur.i32("frame number")
-    count, end = _list(cur, sized, "marker set")
+    """Index a FRAMEOFDATA payload of protocol ``version``. Raises :class:`NatNetProtocolError`.
+
+    A few ``struct`` calls per list and one per marker set; fixed-size reads past the end surface as
+    ``struct.error`` and become a protocol error.
+    """
+    try:
+        return _parse_frame(payload, version >= (4, 1), version[0] >= 4)
+    except struct.error as exc:
+        raise NatNetProtocolError(f"frame ends inside a field ({exc})") from None
+
+
+def _parse_frame(p: bytes, sized: bool, v4: bool) -> Frame:
+    n = len(p)
+    (frame_number,) = _I32.unpack_from(p, 0)
+    pos = 4
+    if sized:
+        count, size = _I32X2.unpack_from(p, pos)
+        pos += 8
+        end = pos + size
+    else:
+        (count,) = _I32.unpack_from(p, pos)
+        pos += 4
+        end = -1
+    if count < 0 or count > n:
+        raise _bad(f"marker set count {count}", pos)
     sets: dict[str, tuple[int, int]] = {}
     for _ in range(count):
-        name = cur.string("marker set name")
-        n = cur.count(f"marker count of {name!r}", _MARKER_SIZE)
-        sets[name] = (cur.pos, n)
-        cur.pos += n * _MARKER_SIZE
-    _end_list(cur, end, "marker set")
-    count, end = _list(cur, sized, "unlabeled marker")
-    cur.skip(count * _MARKER_SIZE, "unlabeled markers")
-    _end_list(cur, end, "unlabeled marker")
-    count, end = _list(cur, sized, "rigid body")
-    cur.skip(count * _RIGID_BODY_SIZE, "rigid bodies")
-    _end_list(cur, end, "rigid body")
-    count, end = _list(cur, sized, "skeleton")
-    for _ in range(count):
-        cur.skip(4, "skeleton id")
-        cur.skip(cur.count("skeleton rigid body count", _RIGID_BODY_SIZE) * _RIGID_BODY_SIZE, "skeleton bodies")
-    _end_list(cur, end, "skeleton")
-    if sized:  # assets (4.1): skipped by their byte size
-        _, end = _list(cur, sized, "asset")
-        cur.pos = end  # type: ignore[assignment]  # sized lists always have an end
-    count, end = _list(cur, sized, "labeled marker")
-    cur.need(count * LABELED_DTYPE.itemsize, "labeled markers")
-    labeled = np.frombuffer(payload, dtype=LABELED_DTYPE, count=count, offset=cur.pos)
-    cur.pos += count * LABELED_DTYPE.itemsize
-    _end_list(cur, end, "labeled marker")
-    for what in ("force plate", "device"):
-        count, end = _list(cur, sized, what)
+        z = p.find(b"\0", pos)
+        if z < 0:
+            raise _bad("marker set name without a NUL", pos)
+        name = p[pos:z].decode("utf-8", errors="replace")
+        (m,) = _I32.unpack_from(p, z + 1)
+        pos = z + 5
+        if m < 0 or pos + _MARKER_SIZE * m > n:
+            raise _bad(f"marker set {name!r} of {m} markers runs past the end", pos)
+        sets[name] = (pos, m)
+        pos += _MARKER_SIZE * m
+    if sized and pos != end:
+        raise _bad(f"marker set list ends here, its byte size says {end}", pos)
+    _, pos = _fixed_list(p, pos, sized, _MARKER_SIZE, "unlabeled marker")
+    _, pos = _fixed_list(p, pos, sized, _RIGID_BODY_SIZE, "rigid body")
+    if sized:
+        pos = _sized_skip(p, pos, "skeleton")
+        pos = _sized_skip(p, pos, "asset")
+    else:
+        (count,) = _I32.unpack_from(p, pos)
+        pos += 4
+        if count < 0 or count > n:
+            raise _bad(f"skeleton count {count}", pos)
         for _ in range(count):
-            cur.skip(4, f"{what} id")
-            for _ in range(cur.count(f"{what} channel count", 4)):
-                cur.skip(cur.count(f"{what} channel frame count", 4) * 4, f"{what} channel data")
-        _end_list(cur, end, what)
-    suffix = _SUFFIX4 if version[0] >= 4 else _SUFFIX3
-    cur.need(suffix.size, "frame suffix")
-    values = suffix.unpack_from(payload, cur.pos)
-    rest = len(payload) - cur.pos - suffix.size
+            (bodies,) = _I32.unpack_from(p, pos + 4)
+            pos += 8 + _RIGID_BODY_SIZE * bodies
+            if bodies < 0 or pos > n:
+                raise _bad(f"skeleton of {bodies} rigid bodies runs past the end", pos)
+    count, pos = _fixed_list(p, pos, sized, LABELED_DTYPE.itemsize, "labeled marker")
+    labeled = np.frombuffer(p, dtype=LABELED_DTYPE, count=count, offset=pos - count * LABELED_DTYPE.itemsize)
+    if sized:
+        pos = _sized_skip(p, pos, "force plate")
+        pos = _sized_skip(p, pos, "device")
+    else:
+        pos = _skip_channels(p, pos, "force plate")
+        pos = _skip_channels(p, pos, "device")
+    suffix = _SUFFIX4 if v4 else _SUFFIX3
+    values = suffix.unpack_from(p, pos)
+    rest = n - pos - suffix.size
     if rest not in (0, len(END_OF_DATA)):
-        raise NatNetProtocolError(f"{rest} bytes follow the frame suffix (expected none or a 4-byte end tag)")
-    precision = (int(values[6]), int(values[7])) if version[0] >= 4 else None
-    return Frame(
-        frame_number, sets, labeled, int(values[0]), int(values[1]), float(values[2]),
-        (int(values[3]), int(values[4]), int(values[5])), precision, int(values[-1]),
-    )
+        raise _bad(f"{rest} bytes follow the frame suffix (expected none or a 4-byte end tag)", pos)
+    precision = (int(values[6]), int(values[7])) if v4 else None
+    return Frame(frame_number, sets, labeled, values[0], values[1], values[2], (values[3], values[4], values[5]),
+                 precision, values[-1])
 
 
 def markerset_xyz(payload: bytes, offset: int, count: int) -> np.ndarray:

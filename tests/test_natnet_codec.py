@@ -199,12 +199,12 @@ def _frame41() -> bytes:
 @pytest.mark.parametrize(
     "mutate, match",
     [
-        (lambda p: p[:-7], "suffix|follow"),
+        (lambda p: p[:-7], "ends inside a field|follow"),
         (lambda p: p + b"\0", "follow the frame suffix"),
         (lambda p: p[:8] + struct.pack("<i", 9999) + p[12:], "byte size"),  # marker set list size
         (lambda p: p[:4] + struct.pack("<i", -1) + p[8:], "count"),
         (lambda p: p[:13] + b"X" * 4 + p[17:], "NUL|count|byte size"),  # name terminator gone
-        (lambda p: b"", "frame number"),
+        (lambda p: b"", "ends inside a field"),
     ],
 )
 def test_malformed_frames_raise(mutate, match):
