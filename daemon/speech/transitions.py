@@ -43,9 +43,9 @@ class Dominance:
 #: dominance per viseme 0..14: bilabials/labiodentals strong and narrow, rounded vowels anticipated early,
 #: vowels and velars weak and broad, silence broad so a pause relaxes to neutral
 DEFAULT_DOMINANCE: tuple[Dominance, ...] = (
-    Dominance(0.6, 8.0, 8.0),     # 0 neutral / silence
-    Dominance(5.0, 25.0, 25.0),   # 1 p b m: lips must close
-    Dominance(2.5, 22.0, 22.0),   # 2 f v: lower lip to upper teeth
+    Dominance(1.0, 8.0, 8.0),     # 0 neutral / silence
+    Dominance(12.0, 25.0, 25.0),  # 1 p b m: lips must close
+    Dominance(6.0, 22.0, 22.0),   # 2 f v: lower lip to upper teeth
     Dominance(0.6, 18.0, 18.0),   # 3 T D
     Dominance(0.4, 18.0, 18.0),   # 4 t d
     Dominance(0.3, 15.0, 15.0),   # 5 k g
@@ -53,11 +53,11 @@ DEFAULT_DOMINANCE: tuple[Dominance, ...] = (
     Dominance(0.5, 18.0, 18.0),   # 7 s z
     Dominance(0.35, 18.0, 18.0),  # 8 n l
     Dominance(0.5, 15.0, 15.0),   # 9 r
-    Dominance(0.3, 8.0, 10.0),    # 10 A:
-    Dominance(0.3, 8.0, 10.0),    # 11 e
-    Dominance(0.3, 8.0, 10.0),    # 12 I
-    Dominance(0.45, 6.0, 10.0),   # 13 Q: anticipatory rounding
-    Dominance(0.45, 6.0, 10.0),   # 14 U
+    Dominance(1.0, 8.0, 10.0),    # 10 A:
+    Dominance(1.0, 8.0, 10.0),    # 11 e
+    Dominance(1.0, 8.0, 10.0),    # 12 I
+    Dominance(1.2, 6.0, 10.0),    # 13 Q: anticipatory rounding
+    Dominance(1.2, 6.0, 10.0),    # 14 U
 )
 
 
