@@ -362,7 +362,7 @@ def train(
         ModelError / ValueError subclasses with a message naming what is wrong.
     """
     from .fap import build_fap_map, compute_fapu
-    from .neutral import axes_from_layout, axes_from_neutral
+    from .neutral import axes_from_layout, axes_from_neutral, axes_with_layout
     from .pca import fit_space
     from .stabilise import is_degenerate, stabilise_batch
 
@@ -381,7 +381,8 @@ def train(
     if layout.up is not None and layout.forward is not None:
         axes, axes_source = axes_from_layout(layout.up, layout.forward), "layout"
     else:
-        axes, axes_source = axes_from_neutral(face_raw, points, c0), "derived"
+        axes = axes_with_layout(axes_from_neutral(face_raw, points, c0), layout.up, layout.forward)
+        axes_source = "derived" if layout.up is None and layout.forward is None else "derived + layout"
     head_neutral = (head_raw - c0) @ axes.T
     # neutral face: median of the stabilised span (robust to head sway within it)
     i0 = np.flatnonzero((first.times >= span[0]) & (first.times < span[1]))

@@ -43,15 +43,16 @@ def span_frames(times: np.ndarray, span: tuple[float, float]) -> np.ndarray:
 
 
 def stillest_span(
-    face: np.ndarray, head: np.ndarray, rate: float, window: float = 0.5, still_fraction: float = 0.1
+    face: np.ndarray, head: np.ndarray, rate: float, window: float = 0.5, rest_weight: float = 1.0
 ) -> tuple[int, int]:
     """Frames ``[start, stop)`` of a ``window``-second span where the face is still and at rest.
 
     Speed is the mean over face markers of the frame-to-frame displacement, measured relative to the head
     markers' centroid (so a head translation is not taken for face motion). Frames with gaps count as moving.
-    A performer also holds poses still (a jaw held open), so among the stillest ``still_fraction`` of the
-    windows the one whose mean face is closest to the take's median face (the pose the face returns to
-    most) wins.
+    A performer also holds poses still (a jaw held open), so the window minimises
+    ``speed / median speed + rest_weight * distance / median distance``, where distance is the window's
+    mean distance to the take's median face (the pose the face keeps returning to). ``rest_weight=0``
+    gives the plain stillest window.
 
     Args:
         face: (n, n_face, 3) raw face markers; head: (n, n_head, 3) raw head markers; rate: frames/s.
@@ -71,13 +72,15 @@ def stillest_span(
     sums = cs[w - 1 :] - cs[: -(w - 1)]  # window of w frames = w-1 steps
     if not sums.min() < 1e299:
         raise NeutralError("no span of the take is free of gaps: give --neutral START:END")
-    thr = np.quantile(sums[sums < 1e299], still_fraction)
     typical = np.nanmedian(rel, axis=0)
     dist = np.linalg.norm(rel - typical, axis=2).mean(axis=1)  # (n,)
     dist = np.where(np.isfinite(dist), dist, 1e300)
     cd = np.concatenate([[0.0], np.cumsum(dist)])
-    wdist = cd[w:] - cd[:-w]  # (n - w + 1,) windows of w frames
-    score = np.where(sums <= thr, wdist[: sums.shape[0]], np.inf)
+    wdist = cd[w:] - cd[:-w]  # (n - w + 1,) windows of w frames, like sums
+    fin = sums < 1e299
+    ms = max(float(np.median(sums[fin])), 1e-300)
+    md = max(float(np.median(wdist[fin])), 1e-300)
+    score = np.where(fin, sums / ms + rest_weight * wdist / md, np.inf)
     start = int(np.argmin(score))
     return start, start + w
 
@@ -162,3 +165,25 @@ def axes_from_neutral(neutral: np.ndarray, points: Mapping[str, int], head_centr
         raise NeutralError("the neutral face's up direction is parallel to its left: cannot derive axes")
     up = up / nu
     return np.stack([left, up, np.cross(left, up)])
+
+
+def axes_with_layout(derived: np.ndarray, up: str | None, forward: str | None) -> np.ndarray:
+    """Axes derived from the neutral face, corrected by whichever of layout ``up`` / ``forward`` is given.
+
+    A given axis is kept exactly; the derived ones are made orthogonal to it (up: left is orthogonalised
+    and forward = left x up; forward: up is orthogonalised and left = up x forward).
+    """
+    if up is not None and forward is not None:
+        return axes_from_layout(up, forward)
+    left, up_d, _ = np.asarray(derived, dtype=np.float64)
+    if up is not None:
+        u = axis_vector(up)
+        left = left - (left @ u) * u
+        left /= np.linalg.norm(left)
+        return np.stack([left, u, np.cross(left, u)])
+    if forward is not None:
+        f = axis_vector(forward)
+        up_d = up_d - (up_d @ f) * f
+        up_d /= np.linalg.norm(up_d)
+        return np.stack([np.cross(up_d, f), up_d, f])
+    return np.asarray(derived, dtype=np.float64)

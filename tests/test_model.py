@@ -144,3 +144,36 @@ def test_train_neutral_span_and_units(tmp_path) -> None:
     assert not rep.neutral_auto and rep.neutral_span[1:] == (pytest.approx(0.1), pytest.approx(0.6))
     np.testing.assert_allclose(model.neutral, truth.neutral_face, atol=0.05)
     assert model.units == "mm"
+
+
+def test_parse_span() -> None:
+    from visemespace.daemon.neutral import NeutralError, parse_span
+
+    assert parse_span("1.5:2") == (1.5, 2.0)
+    for bad in ("2", "2:1", "a:b", "-1:2", "1:2:3", "nan:1"):
+        with pytest.raises(NeutralError):
+            parse_span(bad)
+
+
+def test_stillest_span_prefers_a_still_rest_pose_over_a_held_extreme() -> None:
+    from visemespace.daemon.neutral import NeutralError, stillest_span
+
+    rate, n = 60.0, 600
+    rng = np.random.default_rng(0)
+    t = np.arange(n) / rate
+    jaw = np.where((t > 2) & (t < 4), 10.0, 0.0) + np.where(t > 6, 5 * np.sin(2 * np.pi * t), 0.0)
+    jaw = np.convolve(jaw, np.ones(15) / 15, mode="same")
+    face = np.zeros((n, 4, 3))
+    face[:, :, 1] = -jaw[:, None]
+    face += rng.normal(0, 0.05, face.shape)
+    face[150:210] = face[150:210].mean(axis=0)  # the held open jaw: perfectly still, stillest of all
+    head = np.zeros((n, 3, 3))
+    plain = stillest_span(face, head, rate, rest_weight=0.0)  # the plain stillest window
+    assert 150 <= plain[0] and plain[1] <= 210
+    start, stop = stillest_span(face, head, rate)
+    assert stop - start == 30
+    assert np.abs(jaw[start:stop]).max() < 1.0  # a rest span, not the held-open jaw
+    gaps = face.copy()
+    gaps[:, 0, 0] = np.nan
+    with pytest.raises(NeutralError, match="--neutral"):
+        stillest_span(gaps, head, rate)

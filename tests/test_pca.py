@@ -52,9 +52,7 @@ def test_accumulators_of_several_recordings_merge() -> None:
     accs[0].merge(accs[1])
     accs[0].merge(accs[2])
     allx = np.concatenate([a, b, c])
-    np.testing.assert_allclose(
-        accs[0].covariance(), np.cov(allx, rowvar=False, bias=True), rtol=1e-10, atol=1e-10
-    )
+    np.testing.assert_allclose(accs[0].covariance(), np.cov(allx, rowvar=False, bias=True), rtol=1e-10, atol=1e-10)
     with pytest.raises(SpaceError):
         accs[0].merge(CovarianceAccumulator(3))
     with pytest.raises(SpaceError):
@@ -94,9 +92,7 @@ def test_project_reconstruct_residual() -> None:
     d = sp.reconstruct(e)
     np.testing.assert_allclose(sp.project(d), e, atol=1e-12)
     assert np.all(sp.residual(d) < 1e-12)
-    assert sp.truncated(2).k == 2 and np.all(
-        sp.truncated(2).residual(sp.truncated(2).reconstruct(e[:, :2])) < 1e-12
-    )
+    assert sp.truncated(2).k == 2 and np.all(sp.truncated(2).residual(sp.truncated(2).reconstruct(e[:, :2])) < 1e-12)
     orth = np.linalg.svd(np.vstack([sp.components, np.eye(9)[:5]]).T)[0][:, 4]  # orthogonal to the space
     r = sp.residual(d[0] + 3.0 * orth)
     assert r == pytest.approx(3.0 / np.sqrt(3), rel=1e-9)  # RMS over 3 markers of a 3-unit offset

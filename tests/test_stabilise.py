@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from visemespace.daemon.neutral import NeutralError, axes_from_layout, axes_from_neutral
+from visemespace.daemon.neutral import NeutralError, axes_from_layout, axes_from_neutral, axes_with_layout
 from visemespace.daemon.stabilise import (
     StabiliseError,
     fit_rigid,
@@ -149,3 +149,16 @@ def test_axes_from_neutral_recover_a_turned_face() -> None:
     assert np.abs(axes - rot.T).max() < 1e-12
     with pytest.raises(NeutralError):
         axes_from_neutral(face, {"2.1": 2}, head_c)
+
+
+def test_axes_with_one_layout_axis() -> None:
+    derived = Rotation.from_euler("z", 5, degrees=True).as_matrix().T  # a slightly rolled derived frame
+    ax = axes_with_layout(derived, "+y", None)
+    np.testing.assert_allclose(ax[1], [0, 1, 0])
+    np.testing.assert_allclose(ax @ ax.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(ax) == pytest.approx(1.0)
+    ax = axes_with_layout(derived, None, "+z")
+    np.testing.assert_allclose(ax[2], [0, 0, 1])
+    assert np.linalg.det(ax) == pytest.approx(1.0)
+    np.testing.assert_array_equal(axes_with_layout(derived, None, None), derived)
+    np.testing.assert_allclose(axes_with_layout(derived, "+y", "+z"), np.eye(3))
