@@ -169,7 +169,7 @@ def test_stillest_span_prefers_a_still_rest_pose_over_a_held_extreme() -> None:
     face[150:210] = face[150:210].mean(axis=0)  # the held open jaw: perfectly still, stillest of all
     head = np.zeros((n, 3, 3))
     plain = stillest_span(face, head, rate, rest_weight=0.0)  # the plain stillest window
-    assert 150 <= plain[0] and plain[1] <= 210
+    assert plain[0] >= 150 and plain[1] <= 210
     start, stop = stillest_span(face, head, rate)
     assert stop - start == 30
     assert np.abs(jaw[start:stop]).max() < 1.0  # a rest span, not the held-open jaw
