@@ -80,7 +80,8 @@ def stillest_span(
     fin = sums < 1e299
     ms = max(float(np.median(sums[fin])), 1e-300)
     md = max(float(np.median(wdist[fin])), 1e-300)
-    score = np.where(fin, sums / ms + rest_weight * wdist / md, np.inf)
+    score = np.full(sums.shape, np.inf)
+    score[fin] = sums[fin] / ms + rest_weight * wdist[fin] / md
     start = int(np.argmin(score))
     return start, start + w
 
