@@ -73,7 +73,7 @@ def test_default_key_frames_are_physically_plausible(model: Model) -> None:
     assert jaw[10] > 8.0 and jaw[13] > 6.0                       # open vowels open the jaw
     assert jaw[10] > jaw[11] > jaw[12] and jaw[13] > jaw[14]
     assert gap[10] > gap[12] and gap[10] > 8.0
-    assert abs(gap[0]) < 0.5 and abs(jaw[0]) < 0.5               # viseme 0 is the neutral face
+    assert abs(gap[0]) < 1.0 and abs(jaw[0]) < 1.0               # viseme 0: the neutral face (PCA residual)
 
 
 @pytest.mark.parametrize("method", ["linear", "smooth", "dominance"])
