@@ -293,35 +293,51 @@ def test_drop_oldest_under_overload_counts_drops() -> None:
 
 
 def test_file_source_end_to_end_fap_file_and_journal_equal_offline(tmp_path: Path) -> None:
-    """The real file:// driver: the daemon's .fap output equals Pipeline.process run offline, frame by frame,
-    and the journal holds the recording exactly."""
+    """The real file:// driver: what a subscriber receives and the daemon's .fap output both equal
+    Pipeline.process run offline frame by frame; the journal holds the recording exactly."""
+    from conftest import free_port
+
     from visemespace.daemon.config import FapFileConfig, SourceConfig
     from visemespace.daemon.fapfile import read_fap
+    from visemespace.drivers.recordings import save_recording
 
     rec = animface_recording(400)
     take = tmp_path / "take.csv"
-    from visemespace.drivers.recordings import save_recording
-
     save_recording(rec, take)
     model = animface_model()
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
     cfg = make_config(
-        source=SourceConfig(url=f"file://{take}?speed=0"),
+        source=SourceConfig(url=f"file://{take}?speed=2"),
+        zmq=ZmqConfig(endpoint=endpoint),
         fap=FapFileConfig(enabled=True, path=tmp_path / "live.fap"),
         record=RecordConfig(enabled=True, path=tmp_path / "j.vsj"),
     )
-    svc = Service(cfg, model=model).start()
-    try:
-        wait_until(lambda: svc.counters.frames_out == rec.n_frames, timeout=60)
-    finally:
-        assert svc.stop()
-    fps, frames, mask, values = read_fap(tmp_path / "live.fap")
-    assert fps == rec.rate and len(frames) == rec.n_frames
     offline = Pipeline(model)
     order = rec.indices(model.labels)
+    expected = [offline.process(rec.positions[k][order], float(rec.times[k])).faps.copy()
+                for k in range(rec.n_frames)]
+    with Subscriber(endpoint) as sub:  # connected before the daemon binds: it joins within milliseconds
+        svc = Service(cfg, model=model).start()
+        try:
+            got: list[FapFrame] = []
+            deadline = time.monotonic() + 30
+            while (not got or got[-1].seq < rec.n_frames - 1) and time.monotonic() < deadline:
+                msg = sub.recv(timeout=0.5)
+                if isinstance(msg, FapFrame):
+                    got.append(msg)
+            wait_until(lambda: svc.counters.frames_out == rec.n_frames, timeout=60)
+        finally:
+            assert svc.stop()
+    assert len(got) > rec.n_frames - 30  # at most the first few frames can precede the subscription
+    seqs = [f.seq for f in got]
+    assert seqs == list(range(seqs[0], rec.n_frames)), "a frame was lost after the subscription"
+    for f in got:
+        assert f.faps == dict(zip(model.fap_map.numbers, expected[f.seq].tolist(), strict=True)), f.seq
+    fps, frames, mask, values = read_fap(tmp_path / "live.fap")
+    assert fps == rec.rate and len(frames) == rec.n_frames
     cols = np.array(model.fap_map.numbers) - 1
     for k in range(rec.n_frames):
-        res = offline.process(rec.positions[k][order], float(rec.times[k]))
-        np.testing.assert_array_equal(values[k, cols], res.faps, err_msg=f"frame {k}")
+        np.testing.assert_array_equal(values[k, cols], expected[k], err_msg=f"frame {k}")
     back = read_journal(tmp_path / "j.vsj")
     np.testing.assert_array_equal(back.positions, rec.positions)
     assert back.units == rec.units == "cm"
