@@ -32,6 +32,7 @@ from visemespace.simulators.replay import ReplayOptions
 from visemespace.simulators.vicon import ViconSimulator
 
 _MM: list[tuple[Model, Path]] = []
+ROOT_LAYOUTS = LAYOUT.parent
 
 
 def mm_model(tmp_root: Path) -> tuple[Model, Path]:
@@ -225,3 +226,37 @@ def test_sigterm_on_run_exits_cleanly_with_a_complete_journal(mm, tmp_path: Path
 
     _, fap_frames, _, _ = read_fap(tmp_path / "live.fap")
     assert len(fap_frames) == frames_in  # the .fap header count was fixed up at the clean stop
+
+
+def _run_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "visemespace.daemon", "run", *args], capture_output=True,
+                          text=True, timeout=60)
+
+
+def test_run_startup_errors_are_one_line(mm, tmp_path: Path) -> None:
+    import zmq
+
+    _, model_path = mm
+    take = tmp_path / "t.csv"
+    from visemespace.drivers.recordings import save_recording
+
+    save_recording(animface_recording(30).converted("mm"), take)
+    ctx = zmq.Context.instance()
+    taken = ctx.socket(zmq.PUB)
+    taken.setsockopt(zmq.LINGER, 0)
+    port = taken.bind_to_random_port("tcp://127.0.0.1")
+    try:
+        p = _run_cli("--source", f"file://{take}", "--model", str(model_path), "--zmq", f"tcp://127.0.0.1:{port}",
+                     "--control", f"tcp://127.0.0.1:{free_port()}")
+    finally:
+        taken.close(0)
+    assert p.returncode == 2
+    errors = [ln for ln in p.stderr.splitlines() if "error:" in ln]
+    assert len(errors) == 1 and "Address already in use" in errors[0] and "Traceback" not in p.stderr
+    cfg = tmp_path / "d.toml"
+    layout = ROOT_LAYOUTS / "mpeg4-14.toml"
+    cfg.write_text(f'[source]\nurl = "file://{take}"\nlayout = "{layout}"\n[model]\npath = "{model_path}"\n')
+    p = _run_cli("--config", str(cfg))
+    assert p.returncode == 2 and "does not fit layout" in p.stderr and "Traceback" not in p.stderr
+    p = _run_cli("--config", str(tmp_path / "missing.toml"))
+    assert p.returncode == 2 and "no such config file" in p.stderr
