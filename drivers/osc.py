@@ -1,13 +1,14 @@
 """Driver for QTM's OSC output: frames as OSC bundles over UDP (:mod:`.osc_codec`, docs/protocol-osc.md).
 
-URL format: ``osc://BIND_HOST[:PORT][?rcvbuf=BYTES]``
+URL format: ``osc://BIND_HOST[:PORT][?rcvbuf=BYTES&qtm=HOST[:PORT]]``
 
 - ``BIND_HOST``: the local address to listen on (``127.0.0.1``, ``0.0.0.0`` for every interface).
 - ``PORT``: UDP port, default 22225 (QTM's OSC port).
 - ``rcvbuf``: socket receive buffer to ask for, default 4 MiB (the kernel caps it at ``net.core.rmem_max``).
-
-The driver only listens; it does not send QTM's ``/qtm "Connect PORT"`` handshake (the sender is expected to
-stream to this port, as QTM does once a client connected, or as ``visemespace simulate osc`` does).
+- ``qtm``: a QTM to ask for the stream (its OSC port defaults to 22225). The driver then sends, from its
+  bound socket, the QTM OSC commands ``/qtm "Connect <bound port>"`` and ``/qtm "StreamFrames AllFrames 3D"``
+  on connect (again after 2 s without a frame), and ``/qtm "Disconnect"`` on close. Without ``qtm`` the
+  driver only listens (the sender streams to this port, as ``visemespace simulate osc`` does).
 ``seq`` is QTM's frame number, ``t_source`` the marker timestamp in seconds. Labels come from the marker
 addresses. A malformed datagram is counted in ``stats.bad_packets`` and dropped; a valid OSC packet that is
 not a frame (an event, ``/qtm/no_data`` ...) is counted in ``ignored`` and dropped.
@@ -22,7 +23,7 @@ import time
 
 from .base import Capabilities, Driver
 from .frame import MarkerFrame
-from .osc_codec import OSCDecodeError, OSCFrameDecoder
+from .osc_codec import OSCDecodeError, OSCFrameDecoder, encode_command, first_message
 from .urls import SourceURL
 
 log = logging.getLogger(__name__)
@@ -31,6 +32,21 @@ DEFAULT_PORT = 22225
 DEFAULT_RCVBUF = 4 * 1024 * 1024
 MAX_DATAGRAM = 65536
 _MAX_BLOCK = 0.25  # s; longest single blocking recv, so close() from another thread ends read() soon
+QTM_OSC_PORT = 22225
+RESEND_AFTER = 2.0  # s without a frame before the QTM commands are sent again
+
+
+def parse_host_port(text: str, default_port: int = QTM_OSC_PORT) -> tuple[str, int]:
+    """``HOST[:PORT]`` -> (host, port)."""
+    host, sep, port = text.strip().rpartition(":")
+    if not sep:
+        host, port = port, str(default_port)
+    if not host:
+        raise ValueError(f"{text!r} is not HOST[:PORT]")
+    value = int(port)
+    if not 0 < value < 65536:
+        raise ValueError(f"port {value} out of range")
+    return host, value
 
 
 def _positive_int(text: str) -> int:
@@ -48,8 +64,9 @@ class OSCDriver(Driver):
 
     def __init__(self, url: SourceURL) -> None:
         super().__init__(url)
-        opts = url.options({"rcvbuf": (_positive_int, DEFAULT_RCVBUF)})
+        opts = url.options({"rcvbuf": (_positive_int, DEFAULT_RCVBUF), "qtm": (parse_host_port, None)})
         self.host = url.host or "127.0.0.1"
+        self.qtm: tuple[str, int] | None = opts["qtm"]
         self.port = DEFAULT_PORT if url.port is None else url.port
         self.rcvbuf = opts["rcvbuf"]
         self.ignored = 0
@@ -57,6 +74,8 @@ class OSCDriver(Driver):
         self._sock: socket.socket | None = None
         self._buf = bytearray(MAX_DATAGRAM)
         self._last_bad_log = 0.0
+        self._last_frame = 0.0
+        self._last_ask = 0.0
 
     @property
     def address(self) -> tuple[str, int]:
@@ -79,9 +98,29 @@ class OSCDriver(Driver):
             log.info("%s: receive buffer is %d bytes (asked for %d; see net.core.rmem_max)",
                      self.url.raw, got, self.rcvbuf)
         self._sock = sock
+        if self.qtm is not None:
+            self._ask_qtm()
+
+    def _ask_qtm(self) -> None:
+        """Send QTM the OSC commands that make it stream 3D frames to this socket."""
+        sock = self._sock
+        if sock is None or self.qtm is None:
+            return
+        self._last_ask = time.monotonic()
+        port = sock.getsockname()[1]
+        for command in (f"Connect {port}", "StreamFrames AllFrames 3D"):
+            try:
+                sock.sendto(encode_command(command), self.qtm)
+            except OSError as exc:
+                log.warning("%s: cannot send %r to QTM at %s:%d (%s)", self.url.raw, command, *self.qtm, exc)
+                return
+        log.info("%s: asked QTM at %s:%d to stream to port %d", self.url.raw, *self.qtm, port)
 
     def _disconnect(self) -> None:
         sock, self._sock = self._sock, None
+        if sock is not None and self.qtm is not None:
+            with contextlib.suppress(OSError):
+                sock.sendto(encode_command("Disconnect"), self.qtm)
         if sock is not None:
             with contextlib.suppress(OSError):
                 sock.shutdown(socket.SHUT_RDWR)
@@ -93,7 +132,10 @@ class OSCDriver(Driver):
             sock = self._sock
             if sock is None:
                 raise ConnectionError("socket closed")
-            remaining = deadline - time.monotonic()
+            now = time.monotonic()
+            if self.qtm is not None and now - max(self._last_frame, self._last_ask) >= RESEND_AFTER:
+                self._ask_qtm()
+            remaining = deadline - now
             if remaining <= 0 or self.closed:
                 return None
             sock.settimeout(min(remaining, _MAX_BLOCK))
@@ -111,13 +153,27 @@ class OSCDriver(Driver):
                 self._log_bad(n, exc)
                 continue
             if frame is None:
-                self.ignored += 1
-                log.debug("%s: ignored a non-frame OSC packet (%d bytes)", self.url.raw, n)
+                self._non_frame(bytes(view[:n]))
                 continue
+            self._last_frame = time.monotonic()
             self.labels = frame.labels
             return MarkerFrame.from_positions(
                 frame.frame_number, frame.labels, frame.positions, frame.timestamp_us / 1e6, t_recv
             )
+
+    def _non_frame(self, data: bytes) -> None:
+        """Count a valid OSC packet that is no frame; say what QTM reported (errors, no data, events)."""
+        self.ignored += 1
+        msg = first_message(data)
+        if msg is None:
+            return
+        address, args = msg
+        if address == "/qtm/error":
+            log.warning("%s: QTM error: %s", self.url.raw, " ".join(map(str, args)))
+        elif address in ("/qtm/no_data", "/qtm/cmd_res", "/qtm/event"):
+            log.info("%s: %s %s", self.url.raw, address, " ".join(map(str, args)))
+        else:
+            log.debug("%s: ignored OSC %s", self.url.raw, address)
 
     def _log_bad(self, n: int, exc: Exception) -> None:
         now = time.monotonic()

@@ -32,6 +32,7 @@ TIMETAG_IMMEDIATE = b"\x00\x00\x00\x00\x00\x00\x00\x01"
 DATA_ADDRESS = "/qtm/data"
 MARKER_PREFIX = "/qtm/3d/"
 MARKER_RES_PREFIX = "/qtm/3d_res/"
+COMMAND_ADDRESS = "/qtm"
 MAX_DEPTH = 8  # nested bundles accepted
 
 _I32 = struct.Struct(">i")
@@ -151,6 +152,11 @@ def encode_frame(
     return OSCFrameEncoder(labels).encode(frame_number, timestamp_us, positions, **kw)
 
 
+def encode_command(text: str) -> bytes:
+    """QTM's OSC command message: address ``/qtm`` with one string argument (``"Connect 45454"`` ...)."""
+    return osc_string(COMMAND_ADDRESS) + osc_string(",s") + osc_string(text)
+
+
 # -- general OSC parsing -------------------------------------------------------------------------------------
 def _read_string(data: bytes, i: int, end: int) -> tuple[str, int]:
     nul = data.find(b"\x00", i, end)
@@ -240,6 +246,19 @@ def _as_u32(value: object) -> int:
     if not isinstance(value, int) or isinstance(value, bool):
         raise OSCDecodeError(f"/qtm/data arguments must be int32, got {value!r}")
     return value & 0xFFFFFFFF
+
+
+def first_message(data: bytes) -> tuple[str, list[object]] | None:
+    """Address and arguments of a lone message, or of a bundle's first message (for diagnostics)."""
+    try:
+        if data[:1] == b"#":
+            out: list[_Msg] = []
+            _walk(data, 0, len(data), 0, out)
+            return (out[0][0], out[0][2]) if out else None
+        address, _tags, args = parse_message(data, 0, len(data))
+        return address, args
+    except OSCDecodeError:
+        return None
 
 
 class OSCFrameDecoder:

@@ -329,3 +329,33 @@ def test_close_from_another_thread_ends_a_blocked_read(driver):
     driver.close()
     thread.join(timeout=5)
     assert not thread.is_alive() and result == [None]
+
+
+def test_driver_asks_qtm_for_the_stream():
+    qtm = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    qtm.bind(("127.0.0.1", 0))
+    qtm.settimeout(5.0)
+    driver = open_source(f"osc://127.0.0.1:0?qtm=127.0.0.1:{qtm.getsockname()[1]}")
+    try:
+        driver.open()
+        port = driver.address[1]
+        commands = []
+        for _ in range(2):
+            data, client = qtm.recvfrom(1000)
+            msg = OscMessage(data)
+            assert msg.address == "/qtm"
+            commands.append(msg.params[0])
+        assert commands == [f"Connect {port}", "StreamFrames AllFrames 3D"]
+        err = OscMessageBuilder("/qtm/error")
+        err.add_arg("Not connected")
+        qtm.sendto(err.build().dgram, client)
+        qtm.sendto(encode_frame(9, 0, ("a",), np.ones((1, 3))), client)
+        frame = driver.read(5.0)
+        assert frame is not None and frame.seq == 9 and driver.ignored == 1
+        driver.close()
+        assert OscMessage(qtm.recvfrom(1000)[0]).params == ["Disconnect"]
+    finally:
+        driver.close()
+        qtm.close()
+    with pytest.raises(SourceURLError, match="qtm"):
+        open_source("osc://127.0.0.1:0?qtm=:x")
