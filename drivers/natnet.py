@@ -24,7 +24,8 @@ host, or that do not decode are counted in ``stats.bad_packets`` and dropped.
 **millimetres** and ``driver.units == "mm"`` (the daemon scales to the layout's units). **Gaps.** A marker
 whose marker-set position is not finite (NaN) is a gap. ``t_source`` is the suffix's timestamp (seconds),
 ``seq`` the frame number. A frame whose marker count differs from the model definition is dropped
-(``stats.dropped``) and the definition is requested again; so is a frame whose params say the models changed.
+(``stats.dropped``) and the definition is requested again; it is also requested (the frame is kept) when a
+frame's params say the models changed.
 """
 
 from __future__ import annotations
@@ -63,6 +64,7 @@ log = logging.getLogger(__name__)
 
 RESEND = 0.5  # s between repeats of an unanswered handshake request (UDP may lose it)
 MAX_DATAGRAM = 65535 + 4
+RCVBUF = 1 << 20  # bytes asked for the socket's receive buffer
 M_TO_MM = 1000.0
 MODELS_CHANGED = 0x02  # frame suffix params bit
 
@@ -134,6 +136,8 @@ class NatNetDriver(Driver):
     def _connect(self) -> None:
         self._ip = socket.gethostbyname(self.host)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        with contextlib.suppress(OSError):  # room for bursts; the kernel may cap it (net.core.rmem_max)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
         sock.bind(("0.0.0.0", 0))
         self._sock = sock
         deadline = time.monotonic() + self.timeout

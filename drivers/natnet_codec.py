@@ -232,112 +232,106 @@ class ModelDef:
     unread: int | None = None
 
 
-class _Cursor:
-    """Bounds-checked reads from one payload; every overrun is a NatNetProtocolError."""
-
-    __slots__ = ("data", "pos", "end")
-
-    def __init__(self, data: bytes, pos: int = 0, end: int | None = None) -> None:
-        self.data, self.pos, self.end = data, pos, len(data) if end is None else end
-
-    def need(self, k: int, what: str) -> None:
-        if k < 0 or self.end - self.pos < k:
-            raise NatNetProtocolError(f"{what} needs {k} bytes at offset {self.pos}, {self.end - self.pos} remain")
-
-    def i32(self, what: str) -> int:
-        self.need(4, what)
-        (value,) = _I32.unpack_from(self.data, self.pos)
-        self.pos += 4
-        return int(value)
-
-    def count(self, what: str, item_size: int = 1) -> int:
-        value = self.i32(what)
-        if value < 0 or value * item_size > self.end - self.pos:
-            raise NatNetProtocolError(f"{what} {value} does not fit in the {self.end - self.pos} bytes left")
-        return value
-
-    def string(self, what: str) -> str:
-        z = self.data.find(b"\0", self.pos, self.end)
-        if z < 0:
-            raise NatNetProtocolError(f"{what} at offset {self.pos} has no NUL terminator")
-        text = self.data[self.pos : z].decode("utf-8", errors="replace")
-        self.pos = z + 1
-        return text
-
-    def skip(self, k: int, what: str) -> None:
-        self.need(k, what)
-        self.pos += k
-
-
 def encode_modeldef(markersets: Sequence[tuple[str, Sequence[str]]], version: tuple[int, int]) -> bytes:
     """The MODELDEF datagram describing ``markersets`` [(name, marker names)] at ``version``."""
     parts = [_I32.pack(len(markersets))]
     for name, labels in markersets:
-        body = b"".join(
-            [name.encode("utf-8") + b"\0", _I32.pack(len(labels))] + [x.encode("utf-8") + b"\0" for x in labels]
-        )
-        parts.append(_I32.pack(DatasetType.MARKERSET))
-        if _sized(version):
-            parts.append(_I32.pack(len(body)))
+        body = b"".join([_z(name), _I32.pack(len(labels))] + [_z(x) for x in labels])
+        parts.append(_I32X2.pack(DatasetType.MARKERSET, len(body)) if _sized(version)
+                     else _I32.pack(DatasetType.MARKERSET))
         parts.append(body)
     return encode_message(MessageId.MODELDEF, b"".join(parts))
 
 
-def _skip_rigid_body_description(cur: _Cursor, version: tuple[int, int]) -> None:
-    cur.string("rigid body name")
-    cur.skip(4 + 4 + 12, "rigid body id, parent, offset")
-    n = cur.count("rigid body marker count", 16)
-    cur.skip(n * 16, "rigid body markers")  # n x 3f positions, n x i32 active labels
-    if version[0] >= 4:
-        for _ in range(n):
-            cur.string("rigid body marker name")
+def _z(text: str) -> bytes:
+    return text.encode("utf-8") + b"\0"
+
+
+def _cstr(p: bytes, pos: int, end: int) -> tuple[str, int]:
+    """The NUL-terminated string at ``pos`` (before ``end``) and the offset after it."""
+    z = p.find(b"\0", pos, end)
+    if z < 0:
+        raise _bad("string without a NUL terminator", pos)
+    return p[pos:z].decode("utf-8", errors="replace"), z + 1
+
+
+def _count(p: bytes, pos: int, end: int, item: int, what: str) -> tuple[int, int]:
+    """An i32 count of ``item``-byte (at least) records that must fit before ``end``; offset after it."""
+    (n,) = _I32.unpack_from(p, pos)
+    pos += 4
+    if n < 0 or n * item > end - pos:
+        raise _bad(f"{what} {n} does not fit in the {end - pos} bytes left", pos)
+    return n, pos
+
+
+def _skip_rigid_body_description(p: bytes, pos: int, end: int, version: tuple[int, int]) -> int:
+    _, pos = _cstr(p, pos, end)  # name, then i32 id, i32 parent, 3f offset
+    n, pos = _count(p, pos + 20, end, 16, "rigid body marker count")
+    pos += 16 * n  # n x 3f positions, n x i32 active labels
+    for _ in range(n if version[0] >= 4 else 0):
+        _, pos = _cstr(p, pos, end)  # marker names (4.0 and later)
+    return pos
+
+
+def _markerset_description(p: bytes, pos: int, end: int) -> tuple[str, tuple[str, ...], int]:
+    name, pos = _cstr(p, pos, end)
+    n, pos = _count(p, pos, end, 1, f"marker count of {name!r}")
+    labels = []
+    for _ in range(n):
+        label, pos = _cstr(p, pos, end)
+        labels.append(label)
+    if len(set(labels)) != n:
+        raise _bad(f"marker set {name!r} lists a marker name twice", pos)
+    return name, tuple(labels), pos
 
 
 def decode_modeldef(payload: bytes, version: tuple[int, int]) -> ModelDef:
     """Read the marker sets of a MODELDEF payload; other datasets are skipped (see :class:`ModelDef`)."""
-    cur = _Cursor(payload)
-    count = cur.count("dataset count", 4)
+    try:
+        return _decode_modeldef(payload, version)
+    except struct.error as exc:
+        raise NatNetProtocolError(f"model definition ends inside a field ({exc})") from None
+
+
+def _decode_modeldef(p: bytes, version: tuple[int, int]) -> ModelDef:
+    n = len(p)
+    count, pos = _count(p, 0, n, 4, "dataset count")
     sets: dict[str, tuple[str, ...]] = {}
     for i in range(count):
-        dtype = cur.i32(f"dataset {i + 1} type")
+        (kind,) = _I32.unpack_from(p, pos)
+        pos += 4
         if _sized(version):
-            size = cur.count(f"dataset {i + 1} byte size")
-            end = cur.pos + size
-            if dtype == DatasetType.MARKERSET:
-                body = _Cursor(payload, cur.pos, end)
-                name, labels = _markerset_description(body)
-                if body.pos != end:
-                    raise NatNetProtocolError(f"marker set {name!r} says {size} bytes, uses {body.pos - cur.pos}")
+            size, pos = _count(p, pos, n, 1, f"dataset {i + 1} byte size")
+            if kind == DatasetType.MARKERSET:
+                name, labels, used = _markerset_description(p, pos, pos + size)
+                if used != pos + size:
+                    raise _bad(f"marker set {name!r} says {size} bytes, uses {used - pos}", pos)
                 sets[name] = labels
-            cur.pos = end
-            continue
-        if dtype == DatasetType.MARKERSET:
-            name, labels = _markerset_description(cur)
+            pos += size
+        elif kind == DatasetType.MARKERSET:
+            name, labels, pos = _markerset_description(p, pos, n)
             sets[name] = labels
-        elif dtype == DatasetType.RIGID_BODY:
-            _skip_rigid_body_description(cur, version)
-        elif dtype == DatasetType.SKELETON:
-            cur.string("skeleton name")
-            cur.skip(4, "skeleton id")
-            for _ in range(cur.count("skeleton rigid body count", 24)):
-                _skip_rigid_body_description(cur, version)
-        elif dtype == DatasetType.CAMERA:
-            cur.string("camera name")
-            cur.skip(28, "camera position and orientation")
+        elif kind == DatasetType.RIGID_BODY:
+            pos = _skip_rigid_body_description(p, pos, n, version)
+        elif kind == DatasetType.SKELETON:
+            _, pos = _cstr(p, pos, n)
+            bodies, pos = _count(p, pos + 4, n, 24, "skeleton rigid body count")
+            for _ in range(bodies):
+                pos = _skip_rigid_body_description(p, pos, n, version)
+        elif kind == DatasetType.CAMERA:
+            _, pos = _cstr(p, pos, n)
+            pos += 28  # 3f position, 4f orientation
         else:
-            return ModelDef(sets, unread=dtype)
-    if cur.pos != len(payload):
-        raise NatNetProtocolError(f"{len(payload) - cur.pos} bytes follow the last of {count} datasets")
+            return ModelDef(sets, unread=kind)
+        if pos > n:
+            raise _bad(f"dataset {i + 1} runs past the end", pos)
+    if pos != n:
+        raise _bad(f"{n - pos} bytes follow the last of {count} datasets", pos)
     return ModelDef(sets)
 
 
-def _markerset_description(cur: _Cursor) -> tuple[str, tuple[str, ...]]:
-    name = cur.string("marker set name")
-    n = cur.count(f"marker count of {name!r}", 1)
-    labels = tuple(cur.string(f"marker name in {name!r}") for _ in range(n))
-    if len(set(labels)) != len(labels):
-        raise NatNetProtocolError(f"marker set {name!r} lists a marker name twice")
-    return name, labels
+def _bad(what: str, pos: int) -> NatNetProtocolError:
+    return NatNetProtocolError(f"{what} at offset {pos}")
 
 
 # -- frames ------------------------------------------------------------------------------------------------
@@ -359,10 +353,6 @@ class Frame:
     stamps: tuple[int, int, int]
     precision: tuple[int, int] | None
     params: int
-
-
-def _bad(what: str, pos: int) -> NatNetProtocolError:
-    return NatNetProtocolError(f"{what} at offset {pos}")
 
 
 def _fixed_list(p: bytes, pos: int, sized: bool, item: int, what: str) -> tuple[int, int]:
@@ -439,12 +429,9 @@ def _parse_frame(p: bytes, sized: bool, v4: bool) -> Frame:
         raise _bad(f"marker set count {count}", pos)
     sets: dict[str, tuple[int, int]] = {}
     for _ in range(count):
-        z = p.find(b"\0", pos)
-        if z < 0:
-            raise _bad("marker set name without a NUL", pos)
-        name = p[pos:z].decode("utf-8", errors="replace")
-        (m,) = _I32.unpack_from(p, z + 1)
-        pos = z + 5
+        name, pos = _cstr(p, pos, n)
+        (m,) = _I32.unpack_from(p, pos)
+        pos += 4
         if m < 0 or pos + _MARKER_SIZE * m > n:
             raise _bad(f"marker set {name!r} of {m} markers runs past the end", pos)
         sets[name] = (pos, m)
