@@ -269,6 +269,30 @@ def test_malformed_datagrams_are_counted_and_dropped():
         server.close()
 
 
+def test_models_changed_frame_is_kept_and_the_definition_asked_again():
+    changed = encode_frame(3, [("face", np.ones((2, 3)))], (4, 1), params=0x02)
+    server = ScriptedServer([(True, changed)])
+    d = open_source(f"natnet://127.0.0.1:{server.port}")
+    try:
+        [frame] = _read(d, 1)
+        assert frame.seq == 3 and d.stats.dropped == 0 and d.stats.bad_packets == 0
+        wait_until(lambda: server.received.count(MessageId.REQUEST_MODELDEF) == 2)
+    finally:
+        d.close()
+        server.close()
+
+
+def test_request_frameofdata_gets_the_latest_frame_from_the_data_port(jaw):
+    with NatNetSimulator(jaw, options=ReplayOptions(speed=1, loop=True)) as sim, \
+            socket.socket(type=socket.SOCK_DGRAM) as s:
+        s.settimeout(5)
+        wait_until(lambda: sim.frames_sent > 0)
+        s.sendto(encode_message(MessageId.REQUEST_FRAMEOFDATA), ("127.0.0.1", sim.port))
+        data, addr = s.recvfrom(65536)
+        assert addr[1] == sim.data_port and decode_message(data)[0] == MessageId.FRAMEOFDATA
+        assert sim.clients == 0  # asking for one frame does not subscribe
+
+
 # -- URLs --------------------------------------------------------------------------------------------------
 def test_url_defaults():
     d = open_source("natnet://10.0.0.5")
