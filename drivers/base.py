@@ -162,6 +162,8 @@ class Driver(ABC):
             try:
                 frame = self._receive(deadline)
             except OSError as exc:
+                if self._closed.is_set():
+                    return None  # close() from another thread tore the transport down under us
                 self._lost(exc)
                 continue
             if frame is None:
