@@ -181,3 +181,26 @@ def test_estimate_rate():
     assert estimate_rate(np.array([3]), np.array([0.0])) is None
     assert estimate_rate(np.array([3, 3]), np.array([0.0, 0.0])) is None
     assert estimate_rate(np.array([0, 1, 2, 3]), np.array([0.0, 0.5, 1.0, 1.5]), 1e-3) == 2.0
+
+
+@pytest.mark.parametrize("protocol", ["vicon", "qtm"])
+def test_tcp_protocols_simulate_record_round_trip(source, tmp_path, protocol):
+    pytest.importorskip(f"visemespace.simulators.{protocol}")
+    rec, path = source
+    sim = Simulate(protocol, str(path), "--loop", "--speed", "4")
+    try:
+        match = re.search(rf"({protocol}://[\w.]+:\d+)", sim.first_line())
+        assert match, "no URL printed"
+        out = tmp_path / f"{protocol}.csv"
+        assert main(["record", match.group(1), "--out", str(out), "--frames", "100"]) == 0
+    finally:
+        assert sim.stop() == 0
+    got = load_recording(out)
+    names = [x.split(":")[-1] for x in got.labels]  # vicon labels are Subject:Marker
+    assert sorted(names) == sorted(rec.labels) and got.rate == rec.rate and got.n_frames == 100
+    cols = [names.index(label) for label in rec.labels]
+    idx = (got.frame_numbers - START) % rec.n_frames
+    assert np.all(np.diff(got.frame_numbers) == 1)
+    expected = rec.converted(got.units).positions[idx]
+    np.testing.assert_array_equal(np.isnan(got.positions[:, cols]), np.isnan(expected))  # gaps stay gaps
+    np.testing.assert_allclose(got.positions[:, cols], expected, rtol=1e-6, atol=1e-4)
