@@ -66,6 +66,7 @@ class ServiceCounters:
     source_idle: float = 0.0
     reloads: int = 0
     neutral_retakes: int = 0
+    journal_error: str = ""
     started: float = 0.0
     latency: np.ndarray = field(default_factory=lambda: np.zeros(LATENCY_RING))
     _prev: tuple[float, int, int, int] = (0.0, 0, 0, 0)  # monotonic time, frames in, out, latency mark
@@ -133,7 +134,8 @@ def status_message(service: Service, publish_stats: dict[str, int], advance: boo
             "driver": drv.stats.as_dict(),
         },
         "publish": dict(publish_stats),
-        "journal": {"path": str(journal.path), "frames": journal.frames} if journal else None,
+        "journal": {"path": str(journal.path), "frames": journal.frames, "error": c.journal_error or None}
+        if journal else None,
         "model": {"layout": model.layout_name, "faps": list(model.fap_map.numbers), "k": model.space.k,
                   "reloads": c.reloads, "neutral_retakes": c.neutral_retakes},
     }

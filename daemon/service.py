@@ -18,6 +18,7 @@ every socket (linger 0). ``request_stop()`` only sets a flag: safe from a signal
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import sys
@@ -262,7 +263,11 @@ class Service:
                     continue
                 if frame is None:
                     if journal is not None:
-                        journal.maybe_flush()
+                        try:
+                            journal.maybe_flush()
+                        except OSError as exc:
+                            self._journal_failed(journal, exc)
+                            journal = None
                     now = time.monotonic()
                     if not stalled and now - last > STALL_AFTER:
                         stalled = True
@@ -293,7 +298,11 @@ class Service:
                 if journal is not None:
                     if journal.rate is None and driver.rate:
                         journal.rate = driver.rate
-                    journal.append(frame)
+                    try:
+                        journal.append(frame)
+                    except OSError as exc:
+                        self._journal_failed(journal, exc)
+                        journal = None
                 frames_q.put(frame)
         except BaseException as exc:  # pragma: no cover - reported, then the service stops
             log.exception("capture thread failed")
@@ -309,6 +318,13 @@ class Service:
                     log.error("closing the journal failed: %s", exc)
             self._capture_done.set()
             self.queue.wake()
+
+    def _journal_failed(self, journal: JournalWriter, exc: OSError) -> None:
+        """A journal write failed (disk full ...): stop recording, keep streaming."""
+        self.counters.journal_error = f"{journal.path}: {exc}"
+        log.error("journal write failed, recording stopped (the stream goes on): %s: %s", journal.path, exc)
+        with contextlib.suppress(OSError):
+            journal.close()
 
     # -- worker thread -----------------------------------------------------------------------------------
     def _worker_main(self, ready: threading.Event, errors: list[BaseException]) -> None:

@@ -260,3 +260,26 @@ def test_run_startup_errors_are_one_line(mm, tmp_path: Path) -> None:
     assert p.returncode == 2 and "does not fit layout" in p.stderr and "Traceback" not in p.stderr
     p = _run_cli("--config", str(tmp_path / "missing.toml"))
     assert p.returncode == 2 and "no such config file" in p.stderr
+
+
+def test_a_failing_journal_stops_recording_not_streaming(tmp_path: Path) -> None:
+    from visemespace.daemon.config import RecordConfig
+
+    rec = animface_recording(300)
+    driver = ListDriver(rec.labels, rec.positions, rec.times, pace=600.0)
+    svc = Service(make_config(record=RecordConfig(enabled=True, path=tmp_path / "j.vsj")), model=animface_model(),
+                  driver=driver).start()
+    try:
+        assert svc.journal is not None
+
+        def disk_full() -> None:
+            raise OSError(28, "No space left on device")
+
+        svc.journal.flush = disk_full  # type: ignore[method-assign]
+        driver.go.set()
+        wait_until(lambda: svc.counters.frames_out == rec.n_frames, timeout=30)
+        st = svc.status()
+        assert "No space left" in st["journal"]["error"] and st["errors"] == 0
+    finally:
+        assert svc.stop()
+    assert svc.failure is None
