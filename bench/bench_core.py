@@ -13,8 +13,10 @@ stabilised frames held in memory (100k frames). Memory: tracemalloc peak at 100k
 
 from __future__ import annotations
 
+import statistics
 import time
 import tracemalloc
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +71,18 @@ class Textbook:
         return np.rint(self.scale * disp).astype(np.int32)
 
 
+_SCALE = [1.0]  # quiet-VM 3x3 matmul time / this run's, set by main()
+
+
+def interleaved(a: Callable[[], object], b: Callable[[], object], rounds: int = 7) -> tuple[float, float]:
+    """Median seconds per call of ``a`` and of ``b``, measured in alternation (the load drifts on a shared VM)."""
+    ta, tb = [], []
+    for _ in range(rounds):
+        ta.append(per_call(a, min_time=0.1, repeats=1))
+        tb.append(per_call(b, min_time=0.1, repeats=1))
+    return statistics.median(ta), statistics.median(tb)
+
+
 def per_frame(name: str, model: Model, positions: np.ndarray) -> None:
     pipe = Pipeline(model)
     book = Textbook(model)
@@ -87,15 +101,15 @@ def per_frame(name: str, model: Model, positions: np.ndarray) -> None:
         book(frames[i])
         state["i"] = (i + 1) % n
 
-    base = per_call(textbook) * 1e6
-    fast = per_call(lean) * 1e6
+    fast, base = (x * 1e6 for x in interleaved(lean, textbook))
     print(f"{name}: {model.n_head} head + {model.n_face} face markers, K = {model.space.k}, "
           f"{len(model.fap_map.numbers)} FAPs; identical FAP integers on {same}/{n} frames")  # fmt: skip
     row("Pipeline.process, one frame (target <= 15 us, <= 0.6x)", fast, "us", base, "textbook")
+    row("  same, scaled to the quiet VM by the 3x3 matmul (estimate)", fast * _SCALE[0], "us")
     head = frames[0][: model.n_head]
     src, dst = head.tolist(), model.head_neutral.tolist()
-    row("  head fit alone: scalar QCP", per_call(lambda: fit_rigid(src, dst)) * 1e6, "us",
-        per_call(lambda: kabsch_svd(head, model.head_neutral)) * 1e6, "SVD Kabsch")  # fmt: skip
+    qcp, svd = interleaved(lambda: fit_rigid(src, dst), lambda: kabsch_svd(head, model.head_neutral))
+    row("  head fit alone: scalar QCP", qcp * 1e6, "us", svd * 1e6, "SVD Kabsch")
 
 
 def training(model: Model, n_frames: int, chunk: int = 16384) -> tuple[float, float, float]:
@@ -123,6 +137,10 @@ def peak_memory(model: Model, n_frames: int) -> float:
 
 
 def main() -> None:
+    x33 = np.ones((3, 3))
+    mm = per_call(lambda: x33 @ x33) * 1e6
+    _SCALE[0] = 0.75 / mm
+    row("machine speed: numpy 3x3 @ 3x3", mm, "us", 0.75, "quiet VM (docs)")
     layout = load_layout(ROOT / "configs" / "layouts" / "mpeg4-14.toml")
     rec, _ = synthetic_face(20, 120, noise=0.2, seed=3)
     model, _ = train([rec], layout)
