@@ -35,8 +35,8 @@ def recording(n_markers: int, n_frames: int = 10, rate: float = 100.0) -> Record
 def packets(n_markers: int) -> tuple[bytes, bytes]:
     """(first packet with statics, steady-state dynamic-only packet) as the simulator sends them."""
     sim = ViconSimulator(recording(n_markers))
-    objects = sim._encode_frame(1, sim.recording.positions[1])
-    return sim._packet(objects, True), sim._packet(objects, False)
+    positions = sim.recording.positions[1]
+    return sim.encode(1, positions, True), sim.encode(1, positions, False)
 
 
 def decode_rate(n_markers: int) -> float:

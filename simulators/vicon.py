@@ -39,12 +39,15 @@ import numpy as np
 from ..drivers import vicon_codec as vc
 from ..drivers.recordings import Recording
 from .replay import Disconnect, Replay, ReplayOptions
+from .vicon_encode import MARKER_RADIUS_MM, FrameEncoder, timecode_for
+
+__all__ = ["MARKER_RADIUS_MM", "SERVER_ENUMS", "ViconSimulator", "split_subjects", "timecode_for"]
 
 log = logging.getLogger(__name__)
 
 SERVER_ENUMS = frozenset({1, 2, 5, 6, 7, 23, 26, 29, 37, 39, 40, 42, 100004})
 RING = 512  # frames kept for a ServerPush client that fell behind
-MARKER_RADIUS_MM = 7.0  # reported for every labelled marker (a 14 mm marker)
+PUSH_BATCH = 64  # most frames one sendall carries to a ServerPush client that is behind
 FrameSource = Callable[[threading.Event], Iterable[Any]]
 
 
@@ -64,35 +67,21 @@ def split_subjects(labels: tuple[str, ...], default: str) -> list[tuple[str, lis
     return [(default, list(range(len(labels))), list(labels))]
 
 
-def timecode_for(seq: int, rate: float) -> vc.Timecode:
-    """A timecode for frame ``seq`` at ``rate``: PAL/NTSC/Film when the rate is a multiple, else none."""
-    standard, base, per, sub = vc.TC_NONE, 30, 1, 0
-    total = int(seq * base / rate)
-    for std, fps in ((vc.TC_PAL, 25), (vc.TC_NTSC, 30), (vc.TC_FILM, 24)):
-        ratio = rate / fps
-        if ratio >= 1 and abs(ratio - round(ratio)) < 1e-9:
-            standard, base, per = std, fps, int(round(ratio))
-            total, sub = divmod(seq, per)
-            break
-    secs, frames = divmod(total, base)
-    return vc.Timecode((secs // 3600) % 24, (secs // 60) % 60, secs % 60, frames, sub, per, standard)
-
-
 class _Frame:
     """One published frame: its dynamic objects encoded once, and the packet variants built on demand."""
 
-    __slots__ = ("index", "seq", "objects", "_packets")
+    __slots__ = ("index", "seq", "dynamic", "_packets")
 
-    def __init__(self, index: int, seq: int, objects: list[tuple[int, bytes]]) -> None:
+    def __init__(self, index: int, seq: int, dynamic: bytes) -> None:
         self.index = index
         self.seq = seq
-        self.objects = objects
+        self.dynamic = dynamic
         self._packets: dict[bool, bytes] = {}
 
-    def packet(self, sim: ViconSimulator, with_statics: bool) -> bytes:
+    def packet(self, encoder: FrameEncoder, with_statics: bool) -> bytes:
         pkt = self._packets.get(with_statics)
         if pkt is None:
-            pkt = self._packets[with_statics] = sim._packet(self.objects, with_statics)
+            pkt = self._packets[with_statics] = encoder.packet(self.dynamic, with_statics)
         return pkt
 
 
@@ -173,7 +162,9 @@ class ViconSimulator:
             statics.append((vc.SUBJECT_INFO, vc.encode_subject_info(info)))
         self._statics = statics
         self._quality = [(vc.OBJECT_QUALITY, vc.encode_object_quality(k, 1.0))
-                         for k in range(1, len(groups) + 1)]
+                         for k in range(1, len(groups) + 1)]  # fmt: skip
+        self._encoder = FrameEncoder(self._sid, self._mid, self.rate, statics,
+                                     self._quality if object_quality else [])  # fmt: skip
         self._stop = threading.Event()
         self.finished = threading.Event()
         self._cond = threading.Condition()
@@ -279,8 +270,8 @@ class ViconSimulator:
                     seq, _t, positions = item
                 else:
                     seq, positions = item.seq, item.positions
-                objects = self._encode_frame(int(seq), np.asarray(positions, np.float64))
-                frame = _Frame(index, int(seq), objects)
+                dynamic = self._encoder.dynamic(int(seq), np.asarray(positions, np.float64))
+                frame = _Frame(index, int(seq), dynamic)
                 index += 1
                 with self._cond:
                     self._frame = frame
@@ -290,32 +281,9 @@ class ViconSimulator:
         finally:
             self.finished.set()
 
-    def _encode_frame(self, seq: int, positions: np.ndarray) -> list[tuple[int, bytes]]:
-        t0 = time.perf_counter()
-        ok = np.isfinite(positions).all(axis=1)
-        recs = vc.labeled_records(self._sid[ok], self._mid[ok], positions[ok], MARKER_RADIUS_MM)
-        objects = [
-            (vc.FRAME_INFO, vc.encode_u32(seq & 0xFFFFFFFF if seq & 0xFFFFFFFF != vc.NO_FRAME else 0)),
-            (vc.TIMECODE, vc.encode_timecode(timecode_for(seq, self.rate))),
-            (vc.LABELED_RECONS, vc.encode_labeled_recons(recs)),
-            (vc.UNLABELED_RECONS, vc.encode_unlabeled_recons(np.zeros(0, vc.UNLABELED_RECON))),
-        ]
-        objects.append((vc.LATENCY_INFO, vc.encode_latency_info([("Simulator", time.perf_counter() - t0)])))
-        return objects
-
-    def _packet(self, dynamic: list[tuple[int, bytes]], with_statics: bool) -> bytes:
-        objects = list(dynamic)
-        unchanged: set[int] = set()
-        if with_statics:
-            objects = self._statics + (self._quality if self.object_quality else []) + objects
-        elif self.object_quality:
-            objects = self._quality + objects
-            unchanged = {e for e, _ in self._statics}
-        table: dict[int, int] = {}
-        for e, _ in objects:
-            table[e] = table.get(e, 0) + 1
-        objects.append((vc.CONTENTS, vc.encode_contents(table, unchanged)))
-        return vc.encode_packet(objects)
+    def encode(self, seq: int, positions: np.ndarray, with_statics: bool) -> bytes:
+        """The frame packet this server sends for ``positions`` ((n, 3) mm) as frame ``seq``."""
+        return self._encoder.packet(self._encoder.dynamic(seq, positions), with_statics)
 
     # -- connections -------------------------------------------------------------------------------------
     def _accept_loop(self) -> None:
@@ -421,10 +389,9 @@ class ViconSimulator:
                     if self._stop.is_set() or not client.alive:
                         return
                     pings, client.pings = client.pings, []
-                    frame = self._next_frame(client)
-                    send = frame is not None
-                    if frame is not None:
-                        client.last_index = frame.index
+                    frames = self._next_frames(client)
+                    if frames:
+                        client.last_index = frames[-1].index
                         if client.mode == "pull":
                             client.pulls -= 1
                         elif client.mode == "prefetch":
@@ -434,32 +401,42 @@ class ViconSimulator:
                     with self._cond:
                         self.pings_echoed += len(pings)
                         self.packets_sent += 1
-                if send and frame is not None:
+                if frames:
                     now = time.monotonic()
                     statics = now - client.statics_at >= self.statics_every
                     if statics:
                         client.statics_at = now
-                    client.sock.sendall(frame.packet(self, statics))
+                    first = frames[0].packet(self._encoder, statics)
+                    if len(frames) == 1:
+                        client.sock.sendall(first)
+                    else:  # a push client that is behind: its next frames in one send
+                        client.sock.sendall(b"".join([first] + [f.packet(self._encoder, False) for f in frames[1:]]))
                     with self._cond:
-                        self.packets_sent += 1
+                        self.packets_sent += len(frames)
                         self.statics_sent += statics
         except OSError:
             pass
         finally:
             client.shutdown()
 
-    def _next_frame(self, client: _Client) -> _Frame | None:
-        """The frame to send this client now, if any (call with the lock held)."""
+    def _next_frames(self, client: _Client) -> list[_Frame]:
+        """The frames to send this client now, oldest first (call with the lock held).
+
+        Pull and prefetch get the latest frame; ServerPush gets every frame after the last one it had,
+        up to ``PUSH_BATCH`` at once, from the ring (frames that fell out of it are counted as skipped).
+        """
         frame = self._frame
         if frame is None or not self._due_frame(client, frame):
-            return None
+            return []
         if client.mode != "push" or frame.index == client.last_index + 1 or not self._ring:
-            return frame
+            return [frame]
         oldest = self._ring[0].index
-        if client.last_index + 1 < oldest:
-            self.frames_skipped += oldest - client.last_index - 1
-            return self._ring[0]
-        return self._ring[client.last_index + 1 - oldest]
+        start = client.last_index + 1
+        if start < oldest:
+            self.frames_skipped += oldest - start
+            start = oldest
+        stop = min(frame.index + 1, start + PUSH_BATCH)
+        return [self._ring[i - oldest] for i in range(start, stop)]
 
     def _due(self, client: _Client) -> bool:
         frame = self._frame
