@@ -59,6 +59,8 @@ def test_train_options(synth_csv, tmp_path, capsys) -> None:
     assert main([*args, "--components", "2", "--neutral", "0.1:0.9"]) == 0
     assert "0.100-0.900 s (--neutral)" in capsys.readouterr().out
     assert Model.load(out).space.k == 2
+    assert main(["inspect", str(out), "--plot", str(tmp_path / "two.png"), "--modes", "5"]) == 0
+    assert (tmp_path / "two.png").stat().st_size > 1000
     assert main([*args, "--variance", "0.5"]) == 0
     assert Model.load(out).space.k == 1
 

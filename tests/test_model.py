@@ -177,3 +177,16 @@ def test_stillest_span_prefers_a_still_rest_pose_over_a_held_extreme() -> None:
     gaps[:, 0, 0] = np.nan
     with pytest.raises(NeutralError, match="--neutral"):
         stillest_span(gaps, head, rate)
+
+
+def test_several_recordings_train_like_their_concatenation() -> None:
+    layout = load_layout(MPEG4_14)
+    a, _ = synthetic_face(4, 120, seed=5)
+    b, _ = synthetic_face(3, 120, seed=6, occlusion=0.02)
+    both = Recording(a.labels, np.concatenate([a.positions, b.positions]), 120.0)
+    m1, r1 = train([a, b], layout, components=5, neutral=(0.1, 0.6))
+    m2, r2 = train([both], layout, components=5, neutral=(0.1, 0.6))
+    assert r1.frames_total == r2.frames_total == 840 and r1.frames_used == r2.frames_used < 840
+    assert r1.frames_face_gaps > 0
+    np.testing.assert_allclose(m1.space.components, m2.space.components, atol=1e-9)
+    np.testing.assert_allclose(m1.space.eigenvalues, m2.space.eigenvalues, rtol=1e-9)
