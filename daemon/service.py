@@ -220,6 +220,10 @@ class Service:
         """Stop and clean up: capture ends, queued frames are published, journal and sockets closed."""
         self.request_stop()
         self.driver.close()
+        if not any(t.name == "visemespace-capture" for t in self._threads):
+            self._capture_done.set()  # start() failed before capture began: nothing to wait for
+            if self.journal is not None:
+                self.journal.close()
         self.queue.wake()
         done = self.wait(timeout)
         if not done:

@@ -241,6 +241,13 @@ def test_startup_errors_are_clear(tmp_path: Path) -> None:
         with pytest.raises(OSError, match="Address already in use"):
             second.start()
         assert not any(t.is_alive() for t in second._threads)
+        # the control port taken instead: the worker had started and must end too
+        clash = make_config(control=ControlConfig(endpoint=first.endpoints["control"]))
+        third = Service(clash, model=animface_model(), driver=ListDriver(("a",), np.zeros((1, 1, 3))))
+        t0 = time.monotonic()
+        with pytest.raises(OSError, match="cannot bind the control socket"):
+            third.start()
+        assert not any(t.is_alive() for t in third._threads) and time.monotonic() - t0 < 5
     finally:
         first.stop()
 
