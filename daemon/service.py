@@ -275,8 +275,8 @@ class Service:
                     now = time.monotonic()
                     if not stalled and now - last > STALL_AFTER:
                         stalled = True
-                        c.stalls += 1
                         if c.frames_in:
+                            c.stalls += 1
                             log.warning("no frames from %s for %.1f s", driver.url.raw, now - last)
                         elif not said_waiting:
                             said_waiting = True
@@ -289,11 +289,11 @@ class Service:
                 if stalled or driver.stats.reconnects != reconnects:
                     gap = now - last
                     reconnects = driver.stats.reconnects
-                    c.interruptions += 1
-                    c.last_gap_s = gap
                     c.source_idle = 0.0
                     stalled = False
-                    if c.frames_in:
+                    if c.frames_in:  # (the wait for the very first frame is no interruption)
+                        c.interruptions += 1
+                        c.last_gap_s = gap
                         log.info("frames from %s again after a %.2f s gap", driver.url.raw, gap)
                 last = now
                 if not frame.t_recv:

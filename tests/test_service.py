@@ -156,6 +156,7 @@ def test_live_faps_equal_the_offline_pipeline_and_no_frame_is_lost(running) -> N
     wait_until(lambda: svc.stats["frames_out"] == rec.n_frames, timeout=10)
     st = svc.status()
     assert st["frames_in"] == rec.n_frames and st["dropped"] == 0 and st["errors"] == 0
+    assert st["source"]["interruptions"] == 0 and st["source"]["stalls"] == 0  # waiting to start is neither
 
 
 def test_status_message_and_endpoints(running) -> None:
