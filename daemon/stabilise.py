@@ -157,56 +157,55 @@ def fit_rigid_centred(
         lam -= step
         if abs(step) <= 1e-13 * abs(lam) + 1e-300:
             break
-    # eigenvector: a row of adj(N - lam I), which has rank one
+    # eigenvector: a row of adj(N - lam I), which has rank one (row i = c q_i q). Row 0 (q_w) first: it is
+    # accurate unless the rotation is near 180 degrees; otherwise take the row of the largest diagonal.
     a00 = n00 - lam
     a11 = n11 - lam
     a22 = n22 - lam
     a33 = n33 - lam
-    s0 = a00 * a11 - n01 * n01
-    s1 = a00 * n12 - n01 * n02
-    s2 = a00 * n13 - n01 * n03
     s3 = n01 * n12 - a11 * n02
     s4 = n01 * n13 - a11 * n03
     s5 = n02 * n13 - n12 * n03
     k5 = a22 * a33 - n23 * n23
     k4 = n12 * a33 - n13 * n23
     k3 = n12 * n23 - n13 * a22
-    k2 = n02 * a33 - n03 * n23
-    k1 = n02 * n23 - n03 * a22
-    k0 = n02 * n13 - n03 * n12
-    j00 = a11 * k5 - n12 * k4 + n13 * k3
-    j11 = a00 * k5 - n02 * k2 + n03 * k1
-    j22 = n03 * s4 - n13 * s2 + a33 * s0
-    j33 = n02 * s3 - n12 * s1 + a22 * s0
-    big = max(abs(j00), abs(j11), abs(j22), abs(j33))
-    if big == abs(j00):
-        qw, qx, qy, qz = (
-            j00,
-            -n01 * k5 + n02 * k4 - n03 * k3,
-            n13 * s5 - n23 * s4 + a33 * s3,
-            -n12 * s5 + a22 * s4 - n23 * s3,
-        )
-    elif big == abs(j11):
-        qw, qx, qy, qz = (
-            -n01 * k5 + n12 * k2 - n13 * k1,
-            j11,
-            -n03 * s5 + n23 * s2 - a33 * s1,
-            n02 * s5 - a22 * s2 + n23 * s1,
-        )
-    elif big == abs(j22):
-        qw, qx, qy, qz = (
-            n01 * k4 - a11 * k2 + n13 * k0,
-            -a00 * k4 + n01 * k2 - n03 * k0,
-            j22,
-            -n02 * s4 + n12 * s2 - n23 * s0,
-        )
-    else:
-        qw, qx, qy, qz = (
-            -n01 * k3 + a11 * k1 - n12 * k0,
-            a00 * k3 - n01 * k1 + n02 * k0,
-            -n03 * s3 + n13 * s1 - n23 * s0,
-            j33,
-        )
+    qw = a11 * k5 - n12 * k4 + n13 * k3
+    qx = -n01 * k5 + n02 * k4 - n03 * k3
+    qy = n13 * s5 - n23 * s4 + a33 * s3
+    qz = -n12 * s5 + a22 * s4 - n23 * s3
+    qn = qw * qw + qx * qx + qy * qy + qz * qz
+    if not qw * qw > 0.1 * qn:
+        s0 = a00 * a11 - n01 * n01
+        s1 = a00 * n12 - n01 * n02
+        s2 = a00 * n13 - n01 * n03
+        k2 = n02 * a33 - n03 * n23
+        k1 = n02 * n23 - n03 * a22
+        k0 = n02 * n13 - n03 * n12
+        j11 = a00 * k5 - n02 * k2 + n03 * k1
+        j22 = n03 * s4 - n13 * s2 + a33 * s0
+        j33 = n02 * s3 - n12 * s1 + a22 * s0
+        big = max(abs(qw), abs(j11), abs(j22), abs(j33))
+        if big == abs(j11):
+            qw, qx, qy, qz = (
+                -n01 * k5 + n12 * k2 - n13 * k1,
+                j11,
+                -n03 * s5 + n23 * s2 - a33 * s1,
+                n02 * s5 - a22 * s2 + n23 * s1,
+            )
+        elif big == abs(j22):
+            qw, qx, qy, qz = (
+                n01 * k4 - a11 * k2 + n13 * k0,
+                -a00 * k4 + n01 * k2 - n03 * k0,
+                j22,
+                -n02 * s4 + n12 * s2 - n23 * s0,
+            )
+        elif big == abs(j33):
+            qw, qx, qy, qz = (
+                -n01 * k3 + a11 * k1 - n12 * k0,
+                a00 * k3 - n01 * k1 + n02 * k0,
+                -n03 * s3 + n13 * s1 - n23 * s0,
+                j33,
+            )
     qn = qw * qw + qx * qx + qy * qy + qz * qz
     if not qn > 0.0 or qn != qn:
         return None
