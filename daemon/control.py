@@ -285,6 +285,9 @@ class ControlServer:
         except (ValueError, OSError) as exc:
             log.warning("control %s failed: %s", cmd, exc)
             return {"ok": False, "error": str(exc)}
+        except Exception as exc:  # a bug must not kill the control socket
+            log.exception("control %s raised", cmd)
+            return {"ok": False, "error": f"internal error: {exc!r}"}
         return {"ok": False, "error": f"unknown command {cmd!r} (known: {', '.join(COMMANDS)})"}
 
 
