@@ -355,23 +355,27 @@ def _qcp_rotations(h: np.ndarray, ga: np.ndarray, gb: np.ndarray) -> tuple[np.nd
             if not np.any(np.abs(step) > 1e-13 * np.abs(lam) + 1e-300):
                 break
     a00, a11, a22, a33 = n00 - lam, n11 - lam, n22 - lam, n33 - lam
-    s0, s1, s2 = a00 * a11 - n01 * n01, a00 * n12 - n01 * n02, a00 * n13 - n01 * n03
     s3, s4, s5 = n01 * n12 - a11 * n02, n01 * n13 - a11 * n03, n02 * n13 - n12 * n03
     k5, k4, k3 = a22 * a33 - n23 * n23, n12 * a33 - n13 * n23, n12 * n23 - n13 * a22
-    k2, k1, k0 = n02 * a33 - n03 * n23, n02 * n23 - n03 * a22, n02 * n13 - n03 * n12
-    j = (
-        (a11 * k5 - n12 * k4 + n13 * k3, -n01 * k5 + n02 * k4 - n03 * k3,
-         n13 * s5 - n23 * s4 + a33 * s3, -n12 * s5 + a22 * s4 - n23 * s3),
-        (-n01 * k5 + n12 * k2 - n13 * k1, a00 * k5 - n02 * k2 + n03 * k1,
-         -n03 * s5 + n23 * s2 - a33 * s1, n02 * s5 - a22 * s2 + n23 * s1),
-        (n01 * k4 - a11 * k2 + n13 * k0, -a00 * k4 + n01 * k2 - n03 * k0,
-         n03 * s4 - n13 * s2 + a33 * s0, -n02 * s4 + n12 * s2 - n23 * s0),
-        (-n01 * k3 + a11 * k1 - n12 * k0, a00 * k3 - n01 * k1 + n02 * k0,
-         -n03 * s3 + n13 * s1 - n23 * s0, n02 * s3 - n12 * s1 + a22 * s0),
-    )  # row i of adj(N - lam I), proportional to q_i q  # fmt: skip
-    best = np.argmax(np.abs(np.stack([j[0][0], j[1][1], j[2][2], j[3][3]])), axis=0)
-    qw, qx, qy, qz = (np.choose(best, [j[0][c], j[1][c], j[2][c], j[3][c]]) for c in range(4))
+    # row 0 of adj(N - lam I) is q_w q: accurate unless a rotation is near 180 degrees
+    qw, qx, qy = a11 * k5 - n12 * k4 + n13 * k3, -n01 * k5 + n02 * k4 - n03 * k3, n13 * s5 - n23 * s4 + a33 * s3
+    qz = -n12 * s5 + a22 * s4 - n23 * s3
     qn = qw * qw + qx * qx + qy * qy + qz * qz
+    if np.any(~(qw * qw > 0.1 * qn)):  # some frame turned far: pick each frame's best-conditioned row
+        s0, s1, s2 = a00 * a11 - n01 * n01, a00 * n12 - n01 * n02, a00 * n13 - n01 * n03
+        k2, k1, k0 = n02 * a33 - n03 * n23, n02 * n23 - n03 * a22, n02 * n13 - n03 * n12
+        j = (
+            (qw, qx, qy, qz),
+            (-n01 * k5 + n12 * k2 - n13 * k1, a00 * k5 - n02 * k2 + n03 * k1,
+             -n03 * s5 + n23 * s2 - a33 * s1, n02 * s5 - a22 * s2 + n23 * s1),
+            (n01 * k4 - a11 * k2 + n13 * k0, -a00 * k4 + n01 * k2 - n03 * k0,
+             n03 * s4 - n13 * s2 + a33 * s0, -n02 * s4 + n12 * s2 - n23 * s0),
+            (-n01 * k3 + a11 * k1 - n12 * k0, a00 * k3 - n01 * k1 + n02 * k0,
+             -n03 * s3 + n13 * s1 - n23 * s0, n02 * s3 - n12 * s1 + a22 * s0),
+        )  # row i of adj(N - lam I), proportional to q_i q  # fmt: skip
+        best = np.argmax(np.abs(np.stack([j[0][0], j[1][1], j[2][2], j[3][3]])), axis=0)
+        qw, qx, qy, qz = (np.choose(best, [j[0][c], j[1][c], j[2][c], j[3][c]]) for c in range(4))
+        qn = qw * qw + qx * qx + qy * qy + qz * qz
     s = 2.0 / np.where(qn > 0, qn, 1.0)
     r = np.empty((3, 3) + lam.shape)
     r[0, 0] = 1.0 - s * (qy * qy + qz * qz)

@@ -162,3 +162,17 @@ def test_axes_with_one_layout_axis() -> None:
     assert np.linalg.det(ax) == pytest.approx(1.0)
     np.testing.assert_array_equal(axes_with_layout(derived, None, None), derived)
     np.testing.assert_allclose(axes_with_layout(derived, "+y", "+z"), np.eye(3))
+
+
+def test_batch_qcp_handles_turns_near_180_degrees() -> None:
+    rng = np.random.default_rng(8)
+    dst = rng.normal(size=(4, 3)) * 50
+    rots = Rotation.from_rotvec(rng.normal(size=(30, 3)) * 0.3).as_matrix()
+    far = Rotation.from_rotvec(np.array([[0.0, 0.0, np.pi - 1e-6], [0.0, 3.1, 0.0], [2.0, 2.0, 0.5]])).as_matrix()
+    rots = np.concatenate([rots, far])
+    src = np.einsum("nij,mj->nmi", rots, dst) + 5.0
+    r, _, _, ok = fit_rigid_batch(src, dst)
+    r_svd, _, _, _ = fit_rigid_batch(src, dst, method="svd")
+    assert ok.all()
+    np.testing.assert_allclose(r, np.swapaxes(rots, 1, 2), atol=1e-9)
+    np.testing.assert_allclose(r, r_svd, atol=1e-9)
