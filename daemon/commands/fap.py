@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def convert(
-    model: Model, positions: np.ndarray, times: np.ndarray, hold: float = 0.5
+    model: Model, positions: np.ndarray, times: np.ndarray, hold: float = 0.5, progress: bool = False
 ) -> tuple[np.ndarray, np.ndarray, list[str], int, np.ndarray]:
     """Run the pipeline frame by frame.
 
@@ -40,7 +40,7 @@ def convert(
     heads: list[str] = []
     residual = np.full(n, np.nan)
     filled = 0
-    step = max(1, n // 100)
+    step = max(1, n // 20)
     for i in range(n):
         r = pipe.process(positions[i], float(times[i]))
         faps[i] = r.faps
@@ -48,7 +48,7 @@ def convert(
         heads.append(r.head)
         residual[i] = r.residual
         filled += bool(r.filled)
-        if i % step == 0 and sys.stderr.isatty():
+        if progress and i % step == 0:
             print(f"\rconverting: {100 * i // n:3d} %", end="", file=sys.stderr, flush=True)
     return faps, pcs, heads, filled, residual
 
@@ -64,9 +64,8 @@ def run(args: argparse.Namespace) -> int:
         )
     positions = np.ascontiguousarray(rec.select(model.labels))
     print(f"converting {rec.n_frames} frames at {rec.rate:g} Hz", file=sys.stderr)
-    faps, _, heads, filled, residual = convert(model, positions, rec.times, args.hold)
-    if sys.stderr.isatty():
-        print("\rconverting: 100 %", file=sys.stderr)
+    faps, _, heads, filled, residual = convert(model, positions, rec.times, args.hold, progress=True)
+    print("\rconverting: 100 %", file=sys.stderr)
     write_fap(args.out, model.fap_map.numbers, faps, rec.rate, frame_indices=rec.frame_numbers)
     if args.csv:
         write_fap_csv(args.csv, model.fap_map.numbers, faps, rec.times, frame_indices=rec.frame_numbers)
