@@ -18,7 +18,7 @@ from typing import Any
 from ...drivers.recordings import UNIT_SCALE, load_recording
 from ..errors import UsageError
 
-HELP = "serve a recording live over vicon, qtm, osc or serial (with pacing and fault injection)"
+HELP = "serve a recording live over vicon, qtm, natnet, osc or serial (with pacing and fault injection)"
 
 _POLL = 0.2  # s between checks for the end of the recording
 
