@@ -118,10 +118,14 @@ def test_subscriber_killed_and_restarted() -> None:
         with Subscriber(ep) as sub:  # a new subscriber gets the live stream again
             got = collect(sub, 50)
             assert len(got) == 50 and sub.stats.missed == 0
-        c = svc.counters
-        assert svc.status()["errors"] == 0 and c.frames_in == c.frames_out + len(svc.queue)
     finally:
-        svc.stop()
+        assert svc.stop()
+    # Only after the stop is the count exact: while the source streams, the worker holds a batch it has
+    # taken from the queue but not yet counted out (frames_in == frames_out + queued + in flight). stop()
+    # ends the capture and lets the worker publish everything it was handed, so now none may be missing.
+    c = svc.counters
+    assert svc.status()["errors"] == 0 and len(svc.queue) == 0
+    assert c.frames_in == c.frames_out and svc.queue.full == 0 and svc.queue.dropped == 0
 
 
 def test_a_stalled_subscriber_does_not_affect_capture_or_other_subscribers() -> None:
