@@ -107,7 +107,8 @@ class ViconStream:
         self._tc_raw: bytes | None = None
         self._latency: tuple[tuple[str, float], ...] = ()
         self._lat_raw: bytes | None = None
-        self._static_key: StaticKey | None = None
+        self._static_raw: dict[int, list[bytes]] | None = None  # the static set as raw payloads
+        self._static_keys: set[StaticKey] = set()  # static parts of packets that leave the set as it is
         self._contents_raw: bytes | None = None
         self._contents: tuple[frozenset[int], bool] = (_NO_UNCHANGED, False)
         self._subject_key: tuple[bytes, ...] | None = None
@@ -122,7 +123,8 @@ class ViconStream:
         self.static = None
         self._dynamic = None
         self._dyn_body = None
-        self._static_key = None
+        self._static_raw = None
+        self._static_keys = set()
         self.server_enums = None
         self.pings.clear()
 
@@ -165,14 +167,17 @@ class ViconStream:
         """:meth:`handle` decoding every object (the reference the fast path is tested against)."""
         statics: dict[int, list] = {}
         dynamics: dict[int, list] = {}
-        static_raw: list[tuple[int, bytes]] = []
+        static_raw: dict[int, list[bytes]] = {}
+        static_seq: list[tuple[int, bytes]] = []
         contents: vc.Contents | None = None
         enums = None
         pings = []
         for enum, payload in vc.split_objects(body):
             if enum in vc.STATIC_ENUMS:
                 statics.setdefault(enum, []).append(_decode(enum, payload))
-                static_raw.append((enum, bytes(payload)))
+                raw = bytes(payload)
+                static_raw.setdefault(enum, []).append(raw)
+                static_seq.append((enum, raw))
             elif enum in vc.DYNAMIC_ENUMS:
                 dynamics.setdefault(enum, []).append(_decode(enum, payload))
             elif enum == vc.CONTENTS:
@@ -190,11 +195,16 @@ class ViconStream:
         self.pings += pings
         unchanged = contents.unchanged if contents is not None else frozenset()
         if statics:
-            if contents is not None and self.static is not None:
+            if contents is not None and self.static is not None and self._static_raw is not None:
                 _copy_unchanged(unchanged & vc.STATIC_ENUMS, self.static, statics)
-            self.static = statics
-            # the same static bytes with the same EnumsUnchanged give this same set again (fast path)
-            self._static_key = (tuple(static_raw), unchanged & vc.STATIC_ENUMS)
+                _copy_unchanged(unchanged & vc.STATIC_ENUMS, self._static_raw, static_raw)
+            # Applying the same static objects with the same EnumsUnchanged to the set this gives, gives
+            # it again; so does every earlier key while the set stays the same. The fast path skips those.
+            key = (tuple(static_seq), unchanged & vc.STATIC_ENUMS)
+            if static_raw != self._static_raw or len(self._static_keys) >= 8:
+                self._static_keys = set()
+            self._static_keys.add(key)
+            self.static, self._static_raw = statics, static_raw
             self._statics_changed()
         if not dynamics:
             return None
@@ -272,7 +282,7 @@ class ViconStream:
             static_unchanged, dynamic_unchanged = self._contents
             if dynamic_unchanged:
                 return _SLOW
-        if statics is not None and (tuple(statics), static_unchanged) != self._static_key:
+        if statics is not None and (tuple(statics), static_unchanged) not in self._static_keys:
             return _SLOW
         is_frame = fi >= 0 or lr >= 0 or tc >= 0 or lat >= 0 or ur >= 0 or raw_dynamic
         if is_frame and fi < 0:
