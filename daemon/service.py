@@ -261,6 +261,9 @@ class Service:
                 try:
                     frame = driver.read(READ_TIMEOUT)
                 except Exception:  # a driver bug must not end the capture
+                    if stop.is_set():  # stop() closed the driver under a read (e.g. pyserial's TypeError)
+                        log.debug("driver %s raised while closing", driver.url.raw, exc_info=True)
+                        break
                     c.capture_errors += 1
                     log.exception("driver %s raised", driver.url.raw)
                     stop.wait(0.1)
