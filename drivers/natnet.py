@@ -43,6 +43,7 @@ from .frame import MarkerFrame
 from .natnet_codec import (
     COMMAND_PORT,
     VERSIONS,
+    FrameParams,
     MessageId,
     NatNetProtocolError,
     ServerInfo,
@@ -66,7 +67,6 @@ RESEND = 0.5  # s between repeats of an unanswered handshake request (UDP may lo
 MAX_DATAGRAM = 65535 + 4
 RCVBUF = 1 << 20  # bytes asked for the socket's receive buffer
 M_TO_MM = 1000.0
-MODELS_CHANGED = 0x02  # frame suffix params bit
 
 
 def _positive_seconds(text: str) -> float:
@@ -313,7 +313,7 @@ class NatNetDriver(Driver):
         if span is None:
             raise NatNetProtocolError(f"frame {frame.frame_number} lacks marker set {self.markerset!r}")
         offset, count = span
-        if frame.params & MODELS_CHANGED:
+        if frame.params & FrameParams.MODELS_CHANGED:
             log.info("%s: frame %d says the models changed; asking for the model definition", self.url.raw,
                      frame.frame_number)
             self._request_modeldef()

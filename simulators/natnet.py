@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import logging
 import socket
-import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -40,6 +39,7 @@ from ..drivers.natnet_codec import (
     encode_frame_rate,
     encode_message,
     encode_modeldef,
+    encode_response_int,
     encode_server_info,
     labeled_markers,
     parse_version,
@@ -284,7 +284,7 @@ class NatNetSimulator:
             try:
                 client.version = parse_version(arg)
             except ValueError:
-                return encode_message(MessageId.RESPONSE, struct.pack("<i", -1))
-            return encode_message(MessageId.RESPONSE, struct.pack("<i", 0))
+                return encode_response_int(-1)
+            return encode_response_int(0)
         log.info("natnet simulator: unrecognised request %r", text)
         return encode_message(MessageId.UNRECOGNIZED)
