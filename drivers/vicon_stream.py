@@ -22,6 +22,7 @@ buffers); the ``labels`` tuple is the same object until SubjectInfo changes.
 from __future__ import annotations
 
 import logging
+import struct
 import time
 
 import numpy as np
@@ -34,6 +35,7 @@ log = logging.getLogger(__name__)
 
 DENSE_CELLS = 1 << 20  # largest (subject id x marker id) lookup table kept dense
 COLUMN_CACHE = 256  # distinct (subject, marker) record sequences remembered (occlusion patterns)
+LAYOUT_CACHE = 64  # packet layouts remembered, by body length
 
 #: LabeledRecon as the fast path reads it: (SubjectID, MarkerID) as one little-endian u64, and Position
 RECON_KEY_POS = np.dtype(
@@ -49,6 +51,9 @@ _RAW_DYNAMIC = vc.DYNAMIC_ENUMS - {
     vc.HARDWARE_FRAME_INFO, vc.FRAME_RATE_INFO,
 }  # fmt: skip
 _STATIC = vc.STATIC_ENUMS
+_DYNAMIC = vc.DYNAMIC_ENUMS
+_FRAME_INFO, _LABELED_RECONS, _TIMECODE, _LATENCY_INFO = vc.FRAME_INFO, vc.LABELED_RECONS, vc.TIMECODE, vc.LATENCY_INFO
+_UNLABELED_RECONS, _CONTENTS, _PING, _OBJECT_ENUMS = vc.UNLABELED_RECONS, vc.CONTENTS, vc.PING, vc.OBJECT_ENUMS
 _NO_UNCHANGED: frozenset[int] = frozenset()
 _all_rows = np.logical_and.reduce
 
@@ -116,6 +121,7 @@ class ViconStream:
         self._keys = np.zeros(0, np.uint64)
         self._cols = np.zeros(0, np.intp)
         self._col_cache: dict[bytes, tuple[np.ndarray, np.ndarray, bool]] = {}
+        self._layouts: dict[int, _Layout] = {}
         self._missing = Throttle(5.0)
 
     def reset(self) -> None:
@@ -216,59 +222,18 @@ class ViconStream:
 
     def _fast(self, body: bytes, t_recv: float) -> object:
         """The steady-state packet without per-object decoding; ``_SLOW`` when the full path must do it."""
-        n = len(body)
-        pos = 0
-        fi = tc = lat = lat_end = lr = ur = ct = ct_end = -1
-        statics: list[tuple[int, bytes]] | None = None
-        pings: list[int] | None = None
-        raw_dynamic = False
-        while pos < n:
-            if n - pos < 8:
+        lay = self._layouts.get(len(body))
+        if lay is None or lay.words.unpack_from(body) != lay.values:
+            lay = _walk(body)
+            if lay is None:
                 return _SLOW
-            enum, length = _unpack_header(body, pos)
-            pos += 8
-            end = pos + length
-            if end > n:
-                return _SLOW
-            if enum == vc.FRAME_INFO:
-                if fi >= 0 or length < 4:
-                    return _SLOW
-                fi = pos
-            elif enum == vc.LABELED_RECONS:
-                if lr >= 0 or length < 4 or _unpack_u32(body, pos)[0] * 116 > length - 4:
-                    return _SLOW
-                lr = pos
-            elif enum == vc.TIMECODE:
-                if tc >= 0 or length < 17:
-                    return _SLOW
-                tc = pos
-            elif enum == vc.LATENCY_INFO:
-                if lat >= 0 or not _latency_ok(body, pos, end):
-                    return _SLOW
-                lat, lat_end = pos, end
-            elif enum == vc.UNLABELED_RECONS:
-                if ur >= 0 or length < 4 or _unpack_u32(body, pos)[0] * 108 > length - 4:
-                    return _SLOW
-                ur = pos
-            elif enum == vc.CONTENTS:
-                if ct >= 0:
-                    return _SLOW
-                ct, ct_end = pos, end
-            elif enum in _STATIC:
-                if statics is None:
-                    statics = []
-                statics.append((enum, body[pos:end]))
-            elif enum == vc.PING:
-                if length < 8:
-                    return _SLOW
-                if pings is None:
-                    pings = []
-                pings.append(_unpack_u64(body, pos)[0])
-            elif enum in _RAW_DYNAMIC:
-                raw_dynamic = True
-            elif enum == vc.OBJECT_ENUMS or enum in vc.DYNAMIC_ENUMS:
-                return _SLOW
-            pos = end
+            if len(self._layouts) >= LAYOUT_CACHE:
+                self._layouts.clear()
+            self._layouts[len(body)] = lay
+        fi, tc, lat, lat_end, lr, ur, ct, ct_end = lay.offsets
+        statics = [(e, body[a:b]) for e, a, b in lay.statics] if lay.statics else None
+        pings = [_unpack_u64(body, at)[0] for at in lay.pings] if lay.pings else None
+        is_frame = lay.is_frame
         static_unchanged = _NO_UNCHANGED
         if ct >= 0:
             raw = body[ct:ct_end]
@@ -283,9 +248,6 @@ class ViconStream:
             if dynamic_unchanged:
                 return _SLOW
         if statics is not None and (tuple(statics), static_unchanged) not in self._static_keys:
-            return _SLOW
-        is_frame = fi >= 0 or lr >= 0 or tc >= 0 or lat >= 0 or ur >= 0 or raw_dynamic
-        if is_frame and fi < 0:
             return _SLOW
         # -- everything is valid: apply ------------------------------------------------------------------
         if pings is not None:
@@ -435,17 +397,107 @@ class ViconStream:
         return MarkerFrame(frame_id, frame_id / rate if rate else None, t_recv, self.labels, positions, valid)
 
 
-def _latency_ok(body: bytes, pos: int, end: int) -> bool:
-    """Whether LatencyInfo at ``body[pos:end]`` decodes (u32 count, then (string, f64) per sample)."""
+class _Layout:
+    """Where the objects of one packet shape sit, and the words that identify the shape.
+
+    ``words`` unpacks, in one call, every object header plus the counts and string lengths the fast
+    path validated (LabeledRecons and UnlabeledRecons counts, LatencyInfo count and name lengths); a body
+    of the same length whose words equal ``values`` has the same objects at the same offsets, all valid.
+    """
+
+    __slots__ = ("words", "values", "offsets", "statics", "pings", "is_frame")
+
+    def __init__(self, marks: list[int], body: bytes, offsets: tuple[int, ...],
+                 statics: tuple[tuple[int, int, int], ...], pings: tuple[int, ...],
+                 is_frame: bool) -> None:  # fmt: skip
+        fmt, at = ["<"], 0
+        for mark in sorted(marks):
+            fmt.append(f"{mark - at}xI" if mark > at else "I")
+            at = mark + 4
+        self.words = struct.Struct("".join(fmt))
+        self.values = self.words.unpack_from(body)
+        self.offsets = offsets
+        self.statics = statics
+        self.pings = pings
+        self.is_frame = is_frame
+
+
+def _walk(body: bytes) -> _Layout | None:
+    """Walk the object headers of ``body``: its layout, or None when the full path must handle it."""
+    n = len(body)
+    pos = 0
+    fi = tc = lat = lat_end = lr = ur = ct = ct_end = -1
+    statics: list[tuple[int, int, int]] = []
+    pings: list[int] = []
+    marks: list[int] = []
+    raw_dynamic = False
+    while pos < n:
+        if n - pos < 8:
+            return None
+        enum, length = _unpack_header(body, pos)
+        marks += (pos, pos + 4)
+        pos += 8
+        end = pos + length
+        if end > n:
+            return None
+        if enum == _FRAME_INFO:
+            if fi >= 0 or length < 4:
+                return None
+            fi = pos
+        elif enum == _LABELED_RECONS:
+            if lr >= 0 or length < 4 or _unpack_u32(body, pos)[0] * 116 > length - 4:
+                return None
+            lr = pos
+            marks.append(pos)
+        elif enum == _TIMECODE:
+            if tc >= 0 or length < 17:
+                return None
+            tc = pos
+        elif enum == _LATENCY_INFO:
+            if lat >= 0 or not _latency_marks(body, pos, end, marks):
+                return None
+            lat, lat_end = pos, end
+        elif enum == _UNLABELED_RECONS:
+            if ur >= 0 or length < 4 or _unpack_u32(body, pos)[0] * 108 > length - 4:
+                return None
+            ur = pos
+            marks.append(pos)
+        elif enum == _CONTENTS:
+            if ct >= 0:
+                return None
+            ct, ct_end = pos, end
+        elif enum in _STATIC:
+            statics.append((enum, pos, end))
+        elif enum == _PING:
+            if length < 8:
+                return None
+            pings.append(pos)
+        elif enum in _RAW_DYNAMIC:
+            raw_dynamic = True
+        elif enum == _OBJECT_ENUMS or enum in _DYNAMIC:
+            return None
+        pos = end
+    is_frame = fi >= 0 or lr >= 0 or tc >= 0 or lat >= 0 or ur >= 0 or raw_dynamic
+    if is_frame and fi < 0:
+        return None
+    offsets = (fi, tc, lat, lat_end, lr, ur, ct, ct_end)
+    return _Layout(marks, body, offsets, tuple(statics), tuple(pings), is_frame)
+
+
+def _latency_marks(body: bytes, pos: int, end: int, marks: list[int]) -> bool:
+    """Whether LatencyInfo at ``body[pos:end]`` decodes (u32 count, then (string, f64) per sample);
+    adds the offsets of its count and name lengths to ``marks``."""
     if end - pos < 4:
         return False
     count = _unpack_u32(body, pos)[0]
     if count * 12 > end - pos - 4:
         return False
+    marks.append(pos)
     pos += 4
     for _ in range(count):
         if pos + 4 > end:
             return False
+        marks.append(pos)
         pos += 12 + _unpack_u32(body, pos)[0]
         if pos > end:
             return False
