@@ -35,8 +35,11 @@ from .base import Capabilities, Driver
 from .frame import MarkerFrame
 from .qtm_codec import (
     COMPONENT_NAMES,
+    COMPONENT_WIRE_NAMES,
     DEFAULT_PORT,
     GREETING,
+    LABELLED_COMPONENTS,
+    UNLABELLED_COMPONENTS,
     VERSIONS,
     ComponentType,
     Event,
@@ -49,31 +52,17 @@ from .qtm_codec import (
     decode_string,
     encode_command,
     parse_data,
+    parse_frames,
     parse_parameters,
+    parse_version,
     version_key,
 )
 from .urls import SourceURL, SourceURLError, parse_bool
 
 log = logging.getLogger(__name__)
 
-_LABELLED = (ComponentType.C3D, ComponentType.C3D_RES)
-_UNLABELLED = (ComponentType.C3D_NO_LABELS, ComponentType.C3D_NO_LABELS_RES)
-_WIRE_NAMES = {
-    ComponentType.C3D: "3D",
-    ComponentType.C3D_RES: "3DRes",
-    ComponentType.C3D_NO_LABELS: "3DNoLabels",
-    ComponentType.C3D_NO_LABELS_RES: "3DNoLabelsRes",
-}
 _START_EVENTS = (Event.CAPTURE_STARTED, Event.RT_FROM_FILE_STARTED, Event.CONNECTED)
 _STOP_EVENTS = (Event.CAPTURE_STOPPED, Event.RT_FROM_FILE_STOPPED, Event.CONNECTION_CLOSED)
-
-
-def parse_version(text: str) -> str:
-    """A protocol version the driver speaks (``1.8`` ... ``1.25``)."""
-    value = text.strip()
-    if value not in VERSIONS:
-        raise ValueError(f"{text!r} is not a supported protocol version ({VERSIONS[-1]} ... {VERSIONS[0]})")
-    return value
 
 
 def parse_components(text: str) -> tuple[ComponentType, ...]:
@@ -85,22 +74,11 @@ def parse_components(text: str) -> tuple[ComponentType, ...]:
     if unknown:
         raise ValueError(f"unknown component(s) {', '.join(unknown)} (known: {', '.join(COMPONENT_NAMES)})")
     types = [COMPONENT_NAMES[x] for x in names]
-    labelled = [t for t in types if t in _LABELLED]
-    unlabelled = [t for t in types if t in _UNLABELLED]
+    labelled = [t for t in types if t in LABELLED_COMPONENTS]
+    unlabelled = [t for t in types if t in UNLABELLED_COMPONENTS]
     if len(labelled) > 1 or len(unlabelled) > 1:
         raise ValueError(f"{text!r}: at most one labelled (3d/3dres) and one unlabelled (3dnolabels*) kind")
     return tuple(labelled + unlabelled)
-
-
-def parse_frames(text: str) -> str:
-    """``allframes`` / ``frequency:N`` / ``frequencydivisor:N`` -> the StreamFrames word QTM expects."""
-    value = text.strip().lower()
-    if value == "allframes":
-        return "AllFrames"
-    kind, sep, number = value.partition(":")
-    if sep and kind in ("frequency", "frequencydivisor") and number.isdigit() and int(number) > 0:
-        return ("Frequency:" if kind == "frequency" else "FrequencyDivisor:") + str(int(number))
-    raise ValueError(f"{text!r} (expected allframes, frequency:N or frequencydivisor:N with N > 0)")
 
 
 def _positive_seconds(text: str) -> float:
@@ -139,8 +117,8 @@ class QTMDriver(Driver):
         self.components: tuple[ComponentType, ...] = opts["components"]
         self.frames_word: str = opts["frames"]
         self.timeout: float = opts["timeout"]
-        self._labelled = next((t for t in self.components if t in _LABELLED), None)
-        self._unlabelled = next((t for t in self.components if t in _UNLABELLED), None)
+        self._labelled = next((t for t in self.components if t in LABELLED_COMPONENTS), None)
+        self._unlabelled = next((t for t in self.components if t in UNLABELLED_COMPONENTS), None)
         #: negotiated protocol version, None until connected
         self.version: str | None = None
         #: False after NoMoreData, until frames flow again
@@ -161,7 +139,7 @@ class QTMDriver(Driver):
 
     @property
     def stream_command(self) -> str:
-        return " ".join(["StreamFrames", self.frames_word] + [_WIRE_NAMES[t] for t in self.components])
+        return " ".join(["StreamFrames", self.frames_word] + [COMPONENT_WIRE_NAMES[t] for t in self.components])
 
     # -- connection ---------------------------------------------------------------------------------------
     def _connect(self) -> None:
@@ -304,14 +282,14 @@ class QTMDriver(Driver):
             span = comps.get(self._labelled)
             if span is None:
                 raise QTMProtocolError(
-                    f"frame {packet.frame_number} lacks the {_WIRE_NAMES[self._labelled]} component"
+                    f"frame {packet.frame_number} lacks the {COMPONENT_WIRE_NAMES[self._labelled]} component"
                 )
             xyz = decode_markers(payload, self._labelled, *span).records["xyz"]
         if self._unlabelled is not None:
             span = comps.get(self._unlabelled)
             if span is None:
                 raise QTMProtocolError(
-                    f"frame {packet.frame_number} lacks the {_WIRE_NAMES[self._unlabelled]} component"
+                    f"frame {packet.frame_number} lacks the {COMPONENT_WIRE_NAMES[self._unlabelled]} component"
                 )
             records = decode_markers(payload, self._unlabelled, *span).records
             self.unlabelled_positions = records["xyz"].astype(np.float64)

@@ -89,13 +89,18 @@ class Event(IntEnum):
     TRIGGER = 16
 
 
-#: component name as written in StreamFrames / GetCurrentFrame (lower case) -> type
-COMPONENT_NAMES: dict[str, ComponentType] = {
-    "3d": ComponentType.C3D,
-    "3dres": ComponentType.C3D_RES,
-    "3dnolabels": ComponentType.C3D_NO_LABELS,
-    "3dnolabelsres": ComponentType.C3D_NO_LABELS_RES,
+#: 3D-family component type -> its name as QTM spells it in StreamFrames / GetCurrentFrame
+COMPONENT_WIRE_NAMES: dict[ComponentType, str] = {
+    ComponentType.C3D: "3D",
+    ComponentType.C3D_RES: "3DRes",
+    ComponentType.C3D_NO_LABELS: "3DNoLabels",
+    ComponentType.C3D_NO_LABELS_RES: "3DNoLabelsRes",
 }
+#: the same names in lower case (commands are case-insensitive) -> type
+COMPONENT_NAMES: dict[str, ComponentType] = {name.lower(): t for t, name in COMPONENT_WIRE_NAMES.items()}
+#: components with one record per label (in label order) / with only the markers present, each with an id
+LABELLED_COMPONENTS = (ComponentType.C3D, ComponentType.C3D_RES)
+UNLABELLED_COMPONENTS = (ComponentType.C3D_NO_LABELS, ComponentType.C3D_NO_LABELS_RES)
 
 _XYZ = ("xyz", "<f4", (3,))
 #: per-marker record of each 3D-family component
@@ -326,7 +331,7 @@ def encode_frame(
     parts = []
     present = np.flatnonzero(~np.isnan(positions).any(axis=1))
     for ctype in components:
-        if ctype in (ComponentType.C3D, ComponentType.C3D_RES):
+        if ctype in LABELLED_COMPONENTS:
             parts.append(encode_markers(ctype, positions))
         else:
             parts.append(encode_markers(ctype, positions[present], ids=present + 1))
@@ -402,6 +407,27 @@ def parse_parameters(text: str) -> Parameters:
             raise QTMProtocolError(f"The_3D says {count.strip()} labels but lists {len(labels)}")
         axis = the3d.findtext("AxisUpwards")
     return Parameters(version, frequency, labels, axis)
+
+
+# -- command arguments -----------------------------------------------------------------------------------
+def parse_version(text: str) -> str:
+    """A protocol version both ends speak (``1.8`` ... ``1.25``); ValueError for any other."""
+    value = text.strip()
+    if value not in VERSIONS:
+        raise ValueError(f"{text!r} is not a supported protocol version ({VERSIONS[-1]} ... {VERSIONS[0]})")
+    return value
+
+
+def parse_frames(text: str) -> str:
+    """``allframes`` / ``frequency:N`` / ``frequencydivisor:N`` (any case) -> the StreamFrames word QTM
+    expects (``AllFrames``, ``Frequency:N``, ``FrequencyDivisor:N``); ValueError for anything else."""
+    value = text.strip().lower()
+    if value == "allframes":
+        return "AllFrames"
+    kind, sep, number = value.partition(":")
+    if sep and kind in ("frequency", "frequencydivisor") and number.isdigit() and int(number) > 0:
+        return ("Frequency:" if kind == "frequency" else "FrequencyDivisor:") + str(int(number))
+    raise ValueError(f"{text!r} (expected allframes, frequency:N or frequencydivisor:N with N > 0)")
 
 
 def version_key(version: str) -> tuple[int, int]:
