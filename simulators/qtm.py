@@ -9,7 +9,9 @@ The replay runs as QTM's "measurement": it starts with the simulator (event RTfr
 loop), ``Stop``/``Close`` end it (RTfromFileStopped / CaptureStopped, then NoMoreData to streaming clients),
 ``Start``/``New`` restart it from the first frame. Positions are sent in mm as float32; a missing marker has
 all bits set. Pacing and faults come from :class:`~visemespace.simulators.replay.Replay`; a ``Disconnect``
-fault closes every client connection.
+fault closes every client connection. Each connection is a :class:`~.qtm_session.ClientSession`
+(``simulators/qtm_session.py``: socket, framing, stream subscription); this module is the server (listener,
+measurement, publishing) and answers the commands.
 """
 
 from __future__ import annotations
@@ -18,38 +20,34 @@ import contextlib
 import logging
 import socket
 import threading
-from typing import Any
 
 import numpy as np
 
-from ..drivers.qtm import parse_frames
 from ..drivers.qtm_codec import (
     COMPONENT_NAMES,
-    GREETING,
     VERSION_NOT_SUPPORTED,
     VERSIONS,
     ComponentType,
     Event,
-    PacketReader,
-    PacketType,
     build_parameters_xml,
-    decode_string,
     encode_command,
     encode_error,
     encode_event,
     encode_frame,
     encode_no_more_data,
     encode_xml,
+    parse_frames,
+    parse_version,
     version_key,
 )
 from ..drivers.recordings import Recording
+from .qtm_session import ClientSession
 from .replay import Disconnect, Replay, ReplayOptions
 
 log = logging.getLogger(__name__)
 
 QTM_VERSION_TEXT = "QTM Version is 2.17 (build 0, visemespace simulator)"
 MAX_CLIENTS = 10
-SEND_TIMEOUT = 2.0  # s; a client that cannot take a frame for this long is dropped
 _FIXED_REPLIES = {
     "qtmversion": QTM_VERSION_TEXT,
     "byteorder": "Byte order is little endian",
@@ -62,43 +60,6 @@ PARAMETER_NAMES = frozenset(
     ("all", "general", "3d", "6d", "analog", "force", "gazevector", "eyetracker", "image", "skeleton",
      "skeleton:global", "calibration")
 )
-
-
-class _Client:
-    """One connected client: its socket, protocol version and streaming settings."""
-
-    def __init__(self, sock: socket.socket, addr: Any) -> None:
-        self.sock = sock
-        self.addr = addr
-        self.lock = threading.Lock()
-        self.version = "1.1"
-        self.streaming = False
-        self.components: tuple[ComponentType, ...] = ()
-        self.divisor = 1
-        self.counter = 0
-        self.alive = True
-        self.thread: threading.Thread | None = None
-
-    def send(self, data: bytes) -> None:
-        with self.lock:
-            if not self.alive:
-                return
-            try:
-                self.sock.sendall(data)
-            except OSError as exc:
-                log.info("qtm simulator: dropping client %s (%s)", self.addr, exc)
-                self._close_locked()
-
-    def close(self) -> None:
-        with self.lock:
-            self._close_locked()
-
-    def _close_locked(self) -> None:
-        if self.alive:
-            self.alive = False
-            with contextlib.suppress(OSError):
-                self.sock.shutdown(socket.SHUT_RDWR)
-            self.sock.close()
 
 
 class QTMSimulator:
@@ -125,8 +86,10 @@ class QTMSimulator:
     ) -> None:
         if subject is not None:
             raise ValueError("QTM streams labelled markers without subjects; do not give a subject for qtm")
-        if max_version not in VERSIONS:
-            raise ValueError(f"max_version {max_version!r} is not one of {VERSIONS[-1]} ... {VERSIONS[0]}")
+        try:
+            max_version = parse_version(max_version)
+        except ValueError as exc:
+            raise ValueError(f"max_version: {exc}") from None
         self.recording = recording.converted("mm")
         self.labels = self.recording.labels
         self.rate = float(self.recording.rate)
@@ -139,7 +102,7 @@ class QTMSimulator:
         self._fn0 = int(fn[0]) if len(fn) else 0
         self._span = int(fn[-1] - fn[0] + 1) if len(fn) else 1
         self._lock = threading.Lock()
-        self._clients: list[_Client] = []
+        self._clients: list[ClientSession] = []
         self._latest: tuple[int, float, np.ndarray] | None = None
         self._has_frame = threading.Event()  # set once the running measurement published a frame
         #: set when the recording played to its end by itself (not by a client's Stop); cleared by a start
@@ -277,8 +240,7 @@ class QTMSimulator:
         self._has_frame.set()
         cache: dict[tuple[ComponentType, ...], bytes] = {}
         for client in clients:
-            client.counter += 1
-            if (client.counter - 1) % client.divisor:
+            if not client.take_frame():
                 continue
             packet = cache.get(client.components)
             if packet is None:
@@ -307,9 +269,7 @@ class QTMSimulator:
                 sock, addr = listener.accept()
             except OSError:
                 return
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            sock.settimeout(SEND_TIMEOUT)
-            client = _Client(sock, addr)
+            client = ClientSession(sock, addr)
             with self._lock:
                 full = len(self._clients) >= MAX_CLIENTS
                 if not full:
@@ -323,37 +283,16 @@ class QTMSimulator:
             )
             client.thread.start()
 
-    def _serve_client(self, client: _Client) -> None:
-        reader = PacketReader(max_size=1 << 20)
-        client.send(encode_command(GREETING))
+    def _serve_client(self, client: ClientSession) -> None:
         try:
-            while client.alive and not self._stop.is_set():
-                try:
-                    data = client.sock.recv(65536)
-                except TimeoutError:
-                    continue
-                except OSError:
-                    break
-                if not data:
-                    break
-                for ptype, payload in reader.data_received(data):
-                    if ptype == PacketType.COMMAND:
-                        self._command(client, decode_string(payload))
-                    elif ptype == PacketType.XML:
-                        client.send(encode_error("Setting parameters is not supported by this simulator"))
-                    else:
-                        client.send(encode_error(f"Unexpected packet type {ptype}"))
-                if reader.broken:
-                    log.warning("qtm simulator: client %s sent garbage (%s)", client.addr, reader.broken)
-                    break
+            client.serve(self._command, self._stop)
         finally:
-            client.close()
             with self._lock:
                 if client in self._clients:
                     self._clients.remove(client)
 
     # -- commands -----------------------------------------------------------------------------------------
-    def _command(self, client: _Client, text: str) -> None:
+    def _command(self, client: ClientSession, text: str) -> None:
         words = text.split()
         if not words:
             client.send(encode_error("Parse error"))
@@ -370,7 +309,7 @@ class QTMSimulator:
             return
         handler(client, args)
 
-    def _cmd_version(self, client: _Client, args: list[str]) -> None:
+    def _cmd_version(self, client: ClientSession, args: list[str]) -> None:
         if not args:
             client.send(encode_command(f"Version is {client.version}"))
             return
@@ -385,10 +324,10 @@ class QTMSimulator:
         else:
             client.send(encode_error(VERSION_NOT_SUPPORTED))
 
-    def _cmd_getstate(self, client: _Client, args: list[str]) -> None:
+    def _cmd_getstate(self, client: ClientSession, args: list[str]) -> None:
         client.send(encode_event(self._state))
 
-    def _cmd_getparameters(self, client: _Client, args: list[str]) -> None:
+    def _cmd_getparameters(self, client: ClientSession, args: list[str]) -> None:
         bad = [a for a in args if a not in PARAMETER_NAMES]
         if not args or bad:
             client.send(encode_error(f"Parse error: unknown parameter(s) {' '.join(bad) or '(none)'}"))
@@ -402,7 +341,7 @@ class QTMSimulator:
         )
         client.send(encode_xml(xml))
 
-    def _components(self, client: _Client, names: list[str]) -> tuple[ComponentType, ...] | None:
+    def _components(self, client: ClientSession, names: list[str]) -> tuple[ComponentType, ...] | None:
         unknown = [n for n in names if n not in COMPONENT_NAMES]
         if not names or unknown:
             client.send(encode_error(
@@ -412,7 +351,7 @@ class QTMSimulator:
             return None
         return tuple(dict.fromkeys(COMPONENT_NAMES[n] for n in names))
 
-    def _cmd_getcurrentframe(self, client: _Client, args: list[str]) -> None:
+    def _cmd_getcurrentframe(self, client: ClientSession, args: list[str]) -> None:
         components = self._components(client, args)
         if components is None:
             return
@@ -424,9 +363,9 @@ class QTMSimulator:
         else:
             client.send(encode_frame(*latest, components))
 
-    def _cmd_streamframes(self, client: _Client, args: list[str]) -> None:
+    def _cmd_streamframes(self, client: ClientSession, args: list[str]) -> None:
         if args == ["stop"]:
-            client.streaming = False
+            client.unsubscribe()
             return
         if not args:
             client.send(encode_error("Parse error: StreamFrames needs a rate and components"))
@@ -445,26 +384,25 @@ class QTMSimulator:
         components = self._components(client, rest)
         if components is None:
             return
-        client.components, client.divisor, client.counter = components, divisor, 0
-        client.streaming = True
+        client.subscribe(components, divisor)
         if not self._measuring:
             client.send(encode_no_more_data())
 
-    def _cmd_new(self, client: _Client, args: list[str]) -> None:
+    def _cmd_new(self, client: ClientSession, args: list[str]) -> None:
         if self._measuring:
             client.send(encode_command("Already connected"))
         else:
             client.send(encode_command("Creating new connection"))
             self.start_measurement(Event.CONNECTED)
 
-    def _cmd_close(self, client: _Client, args: list[str]) -> None:
+    def _cmd_close(self, client: ClientSession, args: list[str]) -> None:
         if self._measuring:
             client.send(encode_command("Closing connection"))
             self.stop_measurement(Event.CONNECTION_CLOSED)
         else:
             client.send(encode_command("No connection to close"))
 
-    def _cmd_start(self, client: _Client, args: list[str]) -> None:
+    def _cmd_start(self, client: ClientSession, args: list[str]) -> None:
         from_file = args[:1] == ["rtfromfile"]
         if self._measuring:
             client.send(encode_error("Measurement is already running"))
@@ -472,7 +410,7 @@ class QTMSimulator:
         client.send(encode_command("Starting RT from file" if from_file else "Starting measurement"))
         self.start_measurement(Event.RT_FROM_FILE_STARTED if from_file else Event.CAPTURE_STARTED)
 
-    def _cmd_stop(self, client: _Client, args: list[str]) -> None:
+    def _cmd_stop(self, client: ClientSession, args: list[str]) -> None:
         if not self._measuring:
             client.send(encode_error("No measurement is running"))
             return
@@ -480,11 +418,11 @@ class QTMSimulator:
         from_file = self._state == Event.RT_FROM_FILE_STARTED
         self.stop_measurement(Event.RT_FROM_FILE_STOPPED if from_file else Event.CAPTURE_STOPPED)
 
-    def _cmd_trig(self, client: _Client, args: list[str]) -> None:
+    def _cmd_trig(self, client: ClientSession, args: list[str]) -> None:
         client.send(encode_command("Trig ok"))
         self._broadcast(encode_event(Event.TRIGGER))
 
-    def _cmd_quit(self, client: _Client, args: list[str]) -> None:
+    def _cmd_quit(self, client: ClientSession, args: list[str]) -> None:
         client.close()
 
     _cmd_disconnect = _cmd_quit
