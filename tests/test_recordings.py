@@ -261,6 +261,15 @@ def test_c3d_round_trip_gaps_and_frame_numbers(tmp_path: Path) -> None:
     assert back.warnings == ()
 
 
+@pytest.mark.parametrize("start", [0, 65000, 70000, 100000])
+def test_c3d_round_trip_large_frame_numbers(tmp_path: Path, start: int) -> None:
+    rec = make_rec(dtype=np.float32, frame_numbers=np.arange(start, start + 7))
+    write_c3d(rec, tmp_path / "late.c3d")
+    back = read_c3d(tmp_path / "late.c3d")
+    assert back.frame_numbers.tolist() == list(range(start, start + 7))
+    assert np.array_equal(back.positions, rec.positions, equal_nan=True)
+
+
 def test_c3d_missing_frame_numbers_become_gaps(tmp_path: Path) -> None:
     rec = make_rec(n_frames=5, dtype=np.float32, frame_numbers=np.array([5, 6, 8, 9, 10]))
     write_c3d(rec, tmp_path / "holes.c3d")
@@ -319,19 +328,19 @@ def test_c3d_gaps_from_residual_and_zeros(tmp_path: Path) -> None:
     assert gaps.sum() == 2 and gaps[1, 2] and gaps[3, 0]
 
 
-def test_c3d_refused_by_ezc3d_read_by_builtin_reader(
+def test_c3d_damaged_parameter_read_by_builtin_reader(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     xyz = _grid()
     raw = bytearray(build_c3d(xyz, ["A", "B", "C"], rate=60.0))
     at = raw.find(b"SCALE")
-    raw[at + 7] = 3  # the parameter's data type byte: 3 is no C3D type; ezc3d gives up on the file
+    raw[at + 7] = 3  # the parameter's data type byte: 3 is no C3D type
     p = tmp_path / "bad_param.c3d"
     p.write_bytes(bytes(raw))
     with caplog.at_level(logging.WARNING):
         rec = read_c3d(p)
     assert np.array_equal(rec.positions, xyz) and rec.rate == 60.0 and rec.labels == ("A", "B", "C")
-    assert any("built-in reader" in w for w in rec.warnings)
+    assert any("built-in reader" in w and "not handed to ezc3d" in w for w in rec.warnings)
     assert any("SCALE unreadable" in w for w in rec.warnings)
     assert any("built-in reader" in r.getMessage() for r in caplog.records)
 
@@ -339,9 +348,28 @@ def test_c3d_refused_by_ezc3d_read_by_builtin_reader(
 def test_c3d_big_endian_mips(tmp_path: Path) -> None:
     xyz = _grid()
     p = tmp_path / "mips.c3d"
-    p.write_bytes(build_c3d(xyz, ["A", "B", "C"], processor=86))
+    p.write_bytes(build_c3d(xyz, ["A", "B", "C"], processor=86, units="cm"))
     rec = read_c3d(p)
-    assert np.array_equal(rec.positions, xyz) and rec.labels == ("A", "B", "C")
+    assert np.array_equal(rec.positions, xyz) and rec.labels == ("A", "B", "C") and rec.units == "cm"
+    # ezc3d 1.7 refuses MIPS files; should a later one read them, the built-in path is not taken
+    assert all("ezc3d refused" in w and "MIPS" in w for w in rec.warnings if "built-in" in w)
+
+
+def test_c3d_damage_that_crashes_ezc3d_is_kept_away_from_it(tmp_path: Path) -> None:
+    xyz = _grid()
+    raw = bytearray(build_c3d(xyz, ["A", "B", "C"]))
+    at = raw.find(b"DATA_START") + len("DATA_START") + 2  # past the name and the offset word
+    raw[at + 1] = 188  # dimensions byte: 188 dimensions run far past the record (ezc3d segfaults)
+    p = tmp_path / "dims.c3d"
+    p.write_bytes(bytes(raw))
+    rec = read_c3d(p)
+    assert np.array_equal(rec.positions, xyz)
+    assert any("not handed to ezc3d" in w for w in rec.warnings)
+    raw = bytearray(build_c3d(xyz, ["A", "B", "C"]))
+    struct.pack_into("<H", raw, 6, 54785)  # header first frame after the last
+    p.write_bytes(bytes(raw))
+    rec = read_c3d(p)  # POINT:FRAMES still says 6
+    assert np.array_equal(rec.positions, xyz) and any("reversed" in w for w in rec.warnings)
 
 
 def test_c3d_odd_parameter_blocks_and_truncation(tmp_path: Path) -> None:

@@ -9,10 +9,10 @@ Reading:
 
 Real exports are sometimes non-conforming. Before ezc3d runs, the header and parameter section are
 scanned here (``scan_c3d``) and what is odd is reported (missing ``ANALOG`` / ``FORCE_PLATFORM`` groups,
-a parameter-block count that does not match, missing ``POINT:UNITS`` ...). If ezc3d refuses the file, it
-is retried with ezc3d's ``ignore_bad_formatting``; if that fails too, the points are read by the built-in
-reader (float and integer data, Intel and MIPS byte order). Every such step adds a line to
-``Recording.warnings`` and logs a warning.
+a parameter-block count that does not match, missing ``POINT:UNITS`` ...). If ezc3d refuses the file,
+or the scan finds damage of a kind that crashes ezc3d outright (a parameter running past its record, a
+reversed frame range), the points are read by the built-in reader (float and integer data, Intel and MIPS
+byte order). Every such step adds a line to ``Recording.warnings`` and logs a warning.
 
 Writing (``write_c3d``) goes through ezc3d: float data, ``POINT:UNITS``/``RATE``/``LABELS``, the first
 frame number in the header, residual -1 for gaps.
@@ -53,6 +53,8 @@ class C3DScan:
             ``last_frame``, ``scale``, ``data_start``, ``analog_per_frame``, ``rate``).
         groups: group name -> parameter name -> value (a list of str for text, a flat ndarray otherwise).
         warnings: oddities found while scanning.
+        unsafe: structural damage of the kind that crashes ezc3d (the process, not an exception); a file
+            with any is read by the built-in reader only.
     """
 
     endian: str
@@ -60,6 +62,7 @@ class C3DScan:
     header: dict[str, Any]
     groups: dict[str, dict[str, Any]] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    unsafe: list[str] = field(default_factory=list)
 
     def param(self, group: str, name: str) -> Any:
         return self.groups.get(group, {}).get(name)
@@ -69,6 +72,8 @@ def _decode_value(raw: bytes, at: int, endian: str) -> tuple[Any, int]:
     """One parameter value starting at its type byte; returns (value, index after the data)."""
     dtype = struct.unpack_from("b", raw, at)[0]
     ndim = raw[at + 1]
+    if ndim > 7:
+        raise RecordingError(f"{ndim} dimensions (at most 7)")
     dims = list(raw[at + 2 : at + 2 + ndim])
     at += 2 + ndim
     size = {-1: 1, 1: 1, 2: 2, 4: 4}.get(dtype)
@@ -117,6 +122,9 @@ def scan_c3d(raw: bytes) -> C3DScan:
         "scale": scale, "data_start": data_start, "analog_per_frame": analog_per_frame, "rate": rate,
     }  # fmt: skip
     scan = C3DScan(endian, processor, header)
+    if header["first_frame"] > header["last_frame"] + 1:
+        scan.warnings.append(f"header first frame {w[2]} is after its last frame {w[3]}")
+        scan.unsafe.append("header frame range reversed")
     if processor == 85:
         scan.warnings.append("DEC processor type (VAX floats)")
 
@@ -132,7 +140,7 @@ def scan_c3d(raw: bytes) -> C3DScan:
         name = raw[at + 2 : at + 2 + name_len].decode("latin-1").strip().upper()
         offset_at = at + 2 + name_len
         if offset_at + 2 > len(raw):
-            scan.warnings.append("parameter section ends inside a record")
+            scan.unsafe.append("parameter section ends inside a record")
             break
         offset = struct.unpack_from(endian + "h", raw, offset_at)[0]
         body = offset_at + 2
@@ -140,10 +148,14 @@ def scan_c3d(raw: bytes) -> C3DScan:
             ids[-gid] = name
         else:
             try:
-                value, _ = _decode_value(raw, body, endian)
+                value, end = _decode_value(raw, body, endian)
             except RecordingError as exc:
                 scan.warnings.append(f"parameter {name} unreadable ({exc})")
+                scan.unsafe.append(f"parameter {name} unreadable")
             else:
+                if offset > 0 and end + 1 > offset_at + offset:
+                    scan.warnings.append(f"parameter {name} runs past its record")
+                    scan.unsafe.append(f"parameter {name} runs past its record")
                 params.append((gid, name, value))
         if offset <= 0:
             break
@@ -161,6 +173,19 @@ def scan_c3d(raw: bytes) -> C3DScan:
         scan.groups.setdefault(group, {})[name] = value
     for group in ids.values():
         scan.groups.setdefault(group, {})
+    point_used = _first(scan.param("POINT", "USED"))
+    if point_used is not None and point_used > 0 and not isinstance(scan.param("POINT", "LABELS"), list):
+        scan.warnings.append("POINT:USED is set but there is no text POINT:LABELS")
+        scan.unsafe.append("points without POINT:LABELS")
+    analog_used = _first(scan.param("ANALOG", "USED"))
+    if analog_used is not None and analog_used > 0:
+        expected = analog_used * header["analog_per_frame"]
+        if header["analog_per_frame"] == 0 or expected != header["analog_words"]:
+            scan.warnings.append(
+                f"ANALOG:USED {analog_used:g} x {header['analog_per_frame']} samples per frame does not match "
+                f"the header's {header['analog_words']} analog words per frame"
+            )
+            scan.unsafe.append("ANALOG:USED inconsistent with the header")
     for required in ("POINT", "ANALOG", "FORCE_PLATFORM"):
         if required not in scan.groups:
             scan.warnings.append(f"no {required} group")
@@ -178,10 +203,20 @@ def _first(value: Any) -> float | None:
 def _labels(groups: dict[str, dict[str, Any]], n_points: int, warnings: list[str]) -> tuple[str, ...]:
     """POINT:LABELS, LABELS2, LABELS3 ... cut to ``n_points``, made unique and non-empty."""
     point = groups.get("POINT", {})
-    labels: list[str] = list(point.get("LABELS") or [])
+
+    def texts(key: str) -> list[str]:
+        value = point.get(key)
+        if value is None:
+            return []
+        if isinstance(value, list) and all(isinstance(x, str) for x in value):
+            return value
+        warnings.append(f"POINT:{key} is not text; ignored")
+        return []
+
+    labels = texts("LABELS")
     k = 2
     while len(labels) < n_points and f"LABELS{k}" in point:
-        labels += list(point[f"LABELS{k}"])
+        labels += texts(f"LABELS{k}")
         k += 1
     if len(labels) < n_points:
         warnings.append(f"{n_points - len(labels)} point(s) have no label; named by index")
@@ -284,66 +319,56 @@ def read_c3d(path: str | Path, *, assume_units: str | None = None) -> Recording:
     p = Path(path)
     raw = p.read_bytes()
     warnings: list[str] = []
-    scan: C3DScan | None
-    try:
-        scan = scan_c3d(raw)
-        warnings += scan.warnings
-    except RecordingError as exc:
-        scan = None
-        warnings.append(f"parameter section not understood by the built-in scanner ({exc})")
-
-    import ezc3d
+    scan = scan_c3d(raw)  # raises RecordingError for what is not a C3D file at all
+    warnings += scan.warnings
 
     xyz = residual = None
     groups: dict[str, dict[str, Any]] = {}
     header_rate = header_first = 0.0
-    errors = []
-    for ignore_bad in (False, True):
+    error = ""
+    if scan.unsafe:
+        # ezc3d 1.7 dereferences such damage and takes the process down (seen in fuzzing), so the
+        # built-in reader alone reads these. Not retried with ignore_bad_formatting either: that option
+        # crashes on a reversed frame range.
+        error = "not handed to ezc3d, which crashes on: " + "; ".join(scan.unsafe)
+    else:
+        import ezc3d
+
         try:
-            c = ezc3d.c3d(str(p), ignore_bad_formatting=ignore_bad)
-        except Exception as exc:  # ezc3d raises RuntimeError/IndexError/... for malformed files
-            errors.append(f"{type(exc).__name__}: {exc}")
-            continue
-        if ignore_bad:
-            warnings.append(f"ezc3d refused the file ({errors[0]}); read with ignore_bad_formatting")
-        pts = np.asarray(c["data"]["points"], dtype=np.float64)  # (4, n_points, n_frames)
-        xyz = np.transpose(pts[:3], (2, 1, 0))
-        res = np.asarray(c["data"]["meta_points"]["residuals"], dtype=np.float64)
-        residual = res[0].T if res.size else np.zeros(xyz.shape[:2])
-        groups = _ezc3d_params(c)
-        header_rate = float(c["header"]["points"]["frame_rate"])
-        header_first = float(c["header"]["points"]["first_frame"]) + 1  # ezc3d counts from 0
-        break
+            c = ezc3d.c3d(str(p))
+        except Exception as exc:  # ezc3d raises OSError/RuntimeError/IndexError/... for malformed files
+            error = f"ezc3d refused the file: {type(exc).__name__}: {exc}"
+        else:
+            pts = np.asarray(c["data"]["points"], dtype=np.float64)  # (4, n_points, n_frames)
+            xyz = np.transpose(pts[:3], (2, 1, 0))
+            res = np.asarray(c["data"]["meta_points"]["residuals"], dtype=np.float64)
+            residual = res[0].T if res.size else np.zeros(xyz.shape[:2])
+            groups = _ezc3d_params(c)
+            header_rate = float(c["header"]["points"]["frame_rate"])
+            header_first = float(c["header"]["points"]["first_frame"]) + 1  # ezc3d counts from 0
     if xyz is None or residual is None:
-        if scan is None:
-            raise RecordingError(f"{p}: not a readable C3D file ({'; '.join(errors)})")
         try:
             xyz, residual = _read_points_builtin(raw, scan)
         except (RecordingError, ValueError) as exc:
-            raise RecordingError(
-                f"{p}: cannot read C3D points: ezc3d: {errors[0]}; built-in: {exc}"
-            ) from None
-        warnings.append(f"ezc3d could not read the file ({errors[-1]}); points read by the built-in reader")
+            raise RecordingError(f"{p}: cannot read C3D points ({error}; built-in reader: {exc})") from None
+        warnings.append(f"points read by the built-in reader ({error})")
         groups = scan.groups
         header_rate = float(scan.header["rate"])
         header_first = float(scan.header["first_frame"])
 
-    if scan is not None:
-        # the scan sees the file as written; ezc3d adds default groups of its own
-        for gname in scan.groups:
-            groups.setdefault(gname, {})
-        for key, value in scan.groups.get("POINT", {}).items():
-            if key.startswith("LABELS"):
-                groups.setdefault("POINT", {}).setdefault(key, value)
-
-    if scan is not None:
-        h = scan.header
-        announced = int(_first(scan.param("POINT", "FRAMES")) or h["last_frame"] - h["first_frame"] + 1)
-        if announced != xyz.shape[0] and not any("frames its header announces" in w for w in warnings):
-            warnings.append(f"file holds {xyz.shape[0]} of the {announced} frames its header announces")
+    # the scan sees the file as written; ezc3d adds default groups of its own
+    for gname in scan.groups:
+        groups.setdefault(gname, {})
+    for key, value in scan.groups.get("POINT", {}).items():
+        if key.startswith("LABELS"):
+            groups.setdefault("POINT", {}).setdefault(key, value)
+    h = scan.header
+    announced = int(_first(scan.param("POINT", "FRAMES")) or h["last_frame"] - h["first_frame"] + 1)
+    if announced != xyz.shape[0] and not any("frames its header announces" in w for w in warnings):
+        warnings.append(f"file holds {xyz.shape[0]} of the {announced} frames its header announces")
     n_points = xyz.shape[1]
     labels = _labels(groups, n_points, warnings)
-    units = _units(scan.groups if scan is not None else groups, assume_units, warnings)
+    units = _units(scan.groups, assume_units, warnings)
     rate = _first(groups.get("POINT", {}).get("RATE")) or header_rate
     if not rate or rate <= 0:
         raise RecordingError(f"{p}: no usable frame rate in POINT:RATE or the header")
@@ -391,5 +416,18 @@ def write_c3d(rec: Recording, path: str | Path) -> None:
     c["data"]["points"] = pts
     residuals = np.where(gaps, -1.0, 0.0).T[None, :, :]
     c["data"]["meta_points"] = {"residuals": residuals}
-    c["header"]["points"]["first_frame"] = first
+    if first + n_out < 0xFFFF:
+        c["header"]["points"]["first_frame"] = first
+    else:
+        # The header holds 16-bit frame numbers; TRIAL:ACTUAL_START_FIELD / END_FIELD (two 16-bit words,
+        # counting from 1) hold larger ones. ezc3d stores them as float parameters (exact at these sizes).
+        c["header"]["points"]["first_frame"] = 0
+        c.add_parameter("TRIAL", "ACTUAL_START_FIELD", _field_words(first + 1))
+        c.add_parameter("TRIAL", "ACTUAL_END_FIELD", _field_words(first + max(n_out, 1)))
     c.write(str(path))
+
+
+def _field_words(number: int) -> list[int]:
+    """A 32-bit frame number as the two signed 16-bit words C3D stores (low, high)."""
+    low, high = number & 0xFFFF, (number >> 16) & 0xFFFF
+    return [low - 0x10000 if low > 0x7FFF else low, high - 0x10000 if high > 0x7FFF else high]
