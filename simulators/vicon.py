@@ -18,8 +18,12 @@ subjects (the driver's multi-subject labels round-trip); otherwise one subject n
 the recording's ``name``, else ``"Subject"``) holds every marker with the recording's labels, marker ids
 1..N in label order. Positions are the recording converted to millimetres.
 
-Threads: one accepting, one replaying (encodes each frame once), and two per client (the reader parses
-requests, the writer sends; both use the client's socket, which ``stop`` shuts down to wake them).
+Threads: one accepting, one replaying (encodes each frame once, with the pre-built templates of
+:mod:`.vicon_encode`), and two per client (the reader parses requests, the writer sends; both use the
+client's socket, which ``stop`` shuts down to wake them). ServerPush is lossless for a client that keeps
+up on average: the last ``max(RING, rate * RING_SECONDS)`` frames are kept, and a writer that wakes up
+behind sends its next frames (up to ``PUSH_BATCH``) in one ``sendall``; frames that fell out of the ring
+are counted in ``frames_skipped``. Sockets use TCP_NODELAY.
 """
 
 from __future__ import annotations
@@ -46,7 +50,8 @@ __all__ = ["MARKER_RADIUS_MM", "SERVER_ENUMS", "ViconSimulator", "split_subjects
 log = logging.getLogger(__name__)
 
 SERVER_ENUMS = frozenset({1, 2, 5, 6, 7, 23, 26, 29, 37, 39, 40, 42, 100004})
-RING = 512  # frames kept for a ServerPush client that fell behind
+RING = 512  # fewest frames kept for a ServerPush client that fell behind ...
+RING_SECONDS = 0.25  # ... or this much of the stream, whichever is more
 PUSH_BATCH = 64  # most frames one sendall carries to a ServerPush client that is behind
 FrameSource = Callable[[threading.Event], Iterable[Any]]
 
@@ -68,21 +73,17 @@ def split_subjects(labels: tuple[str, ...], default: str) -> list[tuple[str, lis
 
 
 class _Frame:
-    """One published frame: its dynamic objects encoded once, and the packet variants built on demand."""
+    """One published frame: its dynamic objects, encoded once (a packet around them is one join)."""
 
-    __slots__ = ("index", "seq", "dynamic", "_packets")
+    __slots__ = ("index", "seq", "dynamic")
 
     def __init__(self, index: int, seq: int, dynamic: bytes) -> None:
         self.index = index
         self.seq = seq
         self.dynamic = dynamic
-        self._packets: dict[bool, bytes] = {}
 
     def packet(self, encoder: FrameEncoder, with_statics: bool) -> bytes:
-        pkt = self._packets.get(with_statics)
-        if pkt is None:
-            pkt = self._packets[with_statics] = encoder.packet(self.dynamic, with_statics)
-        return pkt
+        return encoder.packet(self.dynamic, with_statics)
 
 
 class _Client:
@@ -169,7 +170,8 @@ class ViconSimulator:
         self.finished = threading.Event()
         self._cond = threading.Condition()
         self._frame: _Frame | None = None
-        self._ring: deque[_Frame] = deque(maxlen=RING)  # recent frames, for lossless ServerPush
+        ring = max(RING, int(self.rate * RING_SECONDS))
+        self._ring: deque[_Frame] = deque(maxlen=ring)  # recent frames, for lossless ServerPush
         self._clients: list[_Client] = []
         self._threads: list[threading.Thread] = []
         self._listener: socket.socket | None = None
