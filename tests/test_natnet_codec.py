@@ -18,6 +18,7 @@ from visemespace.drivers.natnet_codec import (
     LABELED_DTYPE,
     RIGID_BODY_DTYPE,
     VERSIONS,
+    FrameParams,
     MarkerParams,
     MessageId,
     NatNetProtocolError,
@@ -33,6 +34,7 @@ from visemespace.drivers.natnet_codec import (
     encode_message,
     encode_modeldef,
     encode_request,
+    encode_response_int,
     encode_server_info,
     labeled_markers,
     markerset_xyz,
@@ -188,6 +190,13 @@ def test_parse_version():
     for bad in ("4.2", "2.9", "4", "x.y", ""):
         with pytest.raises(ValueError, match="NatNet protocol version"):
             parse_version(bad)
+
+
+def test_int_response_and_frame_params_bits():
+    assert decode_message(encode_response_int(-1)) == (MessageId.RESPONSE, struct.pack("<i", -1))
+    assert (FrameParams.RECORDING, FrameParams.MODELS_CHANGED) == (0x01, 0x02)
+    frame = parse_frame(decode_message(encode_frame(1, [], (4, 1), params=FrameParams.MODELS_CHANGED))[1], (4, 1))
+    assert frame.params & FrameParams.MODELS_CHANGED and not frame.params & FrameParams.RECORDING
 
 
 # -- malformed ---------------------------------------------------------------------------------------------

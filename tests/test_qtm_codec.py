@@ -14,8 +14,12 @@ from qtm_rt.packet import QRTPacket
 
 from visemespace.drivers.qtm import QTMDriver
 from visemespace.drivers.qtm_codec import (
+    COMPONENT_NAMES,
+    COMPONENT_WIRE_NAMES,
     GREETING,
+    LABELLED_COMPONENTS,
     MARKER_DTYPES,
+    UNLABELLED_COMPONENTS,
     ComponentType,
     PacketReader,
     PacketType,
@@ -31,7 +35,9 @@ from visemespace.drivers.qtm_codec import (
     encode_markers,
     encode_no_more_data,
     parse_data,
+    parse_frames,
     parse_parameters,
+    parse_version,
     version_key,
 )
 from visemespace.drivers.urls import SourceURL
@@ -148,6 +154,27 @@ def test_version_key():
     for bad in ("1", "one.two", "1.", "1.2.3"):
         with pytest.raises(ValueError):
             version_key(bad)
+
+
+def test_command_arguments_both_ends_parse():
+    assert parse_version(" 1.8 ") == "1.8" and parse_version("1.25") == "1.25"
+    for bad in ("1.7", "1.26", "2.0", "1.1", ""):
+        with pytest.raises(ValueError, match="protocol version"):
+            parse_version(bad)
+    assert parse_frames("AllFrames") == "AllFrames"
+    assert parse_frames("frequency:30") == "Frequency:30"
+    assert parse_frames("FREQUENCYDIVISOR:02") == "FrequencyDivisor:2"
+    for bad in ("frequency:0", "frequency:", "frequencydivisor:-1", "every", "frequency:2.5"):
+        with pytest.raises(ValueError, match="expected allframes"):
+            parse_frames(bad)
+
+
+def test_component_names_cover_the_3d_family_once():
+    assert set(COMPONENT_WIRE_NAMES) == set(MARKER_DTYPES) == set(LABELLED_COMPONENTS) | set(UNLABELLED_COMPONENTS)
+    assert not set(LABELLED_COMPONENTS) & set(UNLABELLED_COMPONENTS)
+    assert {COMPONENT_NAMES[name.lower()] for name in COMPONENT_WIRE_NAMES.values()} == set(COMPONENT_WIRE_NAMES)
+    assert all("id" in MARKER_DTYPES[t].names for t in UNLABELLED_COMPONENTS)
+    assert not any("id" in MARKER_DTYPES[t].names for t in LABELLED_COMPONENTS)
 
 
 # -- malformed data -------------------------------------------------------------------------------------

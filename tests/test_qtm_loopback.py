@@ -339,3 +339,9 @@ def test_bad_urls(url):
 def test_simulator_rejects_a_subject(jaw):
     with pytest.raises(ValueError, match="subject"):
         QTMSimulator(jaw, subject="face")
+
+
+@pytest.mark.parametrize("bad", ["1.7", "1.26", "latest"])
+def test_simulator_rejects_an_unknown_max_version(jaw, bad):
+    with pytest.raises(ValueError, match="max_version"):
+        QTMSimulator(jaw, max_version=bad)
