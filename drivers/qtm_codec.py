@@ -147,7 +147,7 @@ class PacketReader:
         while end - pos >= HEADER.size:
             size, ptype = HEADER.unpack_from(buf, pos)
             if size < HEADER.size or size > self.max_size:
-                self.broken = f"packet size {size} at stream offset is impossible (framing lost)"
+                self.broken = f"packet size {size} is outside {HEADER.size} ... {self.max_size} bytes: framing lost"
                 buf.clear()
                 return out
             if end - pos < size:
