@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import math
 import socket
 import time
 
@@ -59,7 +58,7 @@ from .natnet_codec import (
     parse_frame,
     parse_version,
 )
-from .urls import SourceURL, SourceURLError
+from .urls import SourceURL, SourceURLError, parse_seconds
 
 log = logging.getLogger(__name__)
 
@@ -67,13 +66,6 @@ RESEND = 0.5  # s between repeats of an unanswered handshake request (UDP may lo
 MAX_DATAGRAM = 65535 + 4
 RCVBUF = 1 << 20  # bytes asked for the socket's receive buffer
 M_TO_MM = 1000.0
-
-
-def _positive_seconds(text: str) -> float:
-    value = float(text)
-    if not (value > 0 and math.isfinite(value)):
-        raise ValueError(f"{text!r} is not a positive number of seconds")
-    return value
 
 
 def _port(text: str) -> int:
@@ -93,8 +85,8 @@ OPTIONS = {
     "subject": (_subject, None),
     "version": (parse_version, VERSIONS[-1]),
     "data_port": (_port, None),
-    "timeout": (_positive_seconds, 3.0),
-    "keepalive": (_positive_seconds, 1.0),
+    "timeout": (parse_seconds, 3.0),
+    "keepalive": (parse_seconds, 1.0),
 }
 
 

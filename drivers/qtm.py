@@ -57,7 +57,7 @@ from .qtm_codec import (
     parse_version,
     version_key,
 )
-from .urls import SourceURL, SourceURLError, parse_bool
+from .urls import SourceURL, SourceURLError, parse_bool, parse_seconds
 
 log = logging.getLogger(__name__)
 
@@ -81,19 +81,12 @@ def parse_components(text: str) -> tuple[ComponentType, ...]:
     return tuple(labelled + unlabelled)
 
 
-def _positive_seconds(text: str) -> float:
-    value = float(text)
-    if not (value > 0 and np.isfinite(value)):
-        raise ValueError(f"{text!r} is not a positive number of seconds")
-    return value
-
-
 OPTIONS = {
     "version": (parse_version, VERSIONS[0]),
     "fallback": (parse_bool, True),
     "components": (parse_components, (ComponentType.C3D,)),
     "frames": (parse_frames, "AllFrames"),
-    "timeout": (_positive_seconds, 3.0),
+    "timeout": (parse_seconds, 3.0),
 }
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -77,3 +78,11 @@ def parse_bool(text: str) -> bool:
     if value in ("0", "false", "no", "off"):
         return False
     raise ValueError(f"{text!r} is not a boolean")
+
+
+def parse_seconds(text: str) -> float:
+    """A positive, finite number of seconds (``timeout=3``, ``keepalive=0.5``)."""
+    value = float(text)
+    if not (value > 0 and math.isfinite(value)):
+        raise ValueError(f"{text!r} is not a positive number of seconds")
+    return value
