@@ -194,7 +194,11 @@ def packet(draw: st.DrawFn) -> bytes:
     if draw(st.integers(0, 5)):
         if draw(st.integers(0, 7)):
             objects.append((vc.FRAME_INFO, vc.encode_u32(draw(st.sampled_from([0, 1, 7, vc.NO_FRAME])))))
-        rows = draw(st.lists(st.tuples(*IDS, st.tuples(COORD, COORD, COORD)), max_size=6))
+        point = st.tuples(COORD, COORD, COORD)
+        if draw(st.booleans()):
+            rows = draw(st.lists(st.tuples(*IDS, point), max_size=6))
+        else:  # subject 1's markers in label order, a prefix: the identity mapping and its near misses
+            rows = [(1, m, p) for m, p in zip((1, 2, 3), draw(st.lists(point, max_size=3)), strict=False)]
         for _ in range(draw(st.sampled_from([1, 1, 1, 0, 2]))):
             objects.append((vc.LABELED_RECONS, recons(rows)))
         if draw(st.booleans()):
