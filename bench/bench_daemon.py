@@ -3,7 +3,7 @@
 The daemon (``Service``: capture thread, queue, label map, ``Pipeline.process``, msgpack, ZeroMQ PUB) runs
 in a child process; so does the **baseline**, a bare relay over the same transports (the same driver reads
 the same source, one small msgpack map per frame goes out on ZeroMQ PUB; no queue, no pipeline). This
-process is the source and the subscriber. The model is trained on the AnimFace jaw take (in mm).
+process is the source and the subscriber. Data: the bundled jaw take and model (``daemon/data``).
 
 1. Latency source -> subscriber at 120 Hz and 1 kHz: this process sends QTM-layout OSC bundles over UDP
    (the ``osc://`` driver) whose timestamp is the send time; latency = subscriber receive - send time.
@@ -23,7 +23,6 @@ import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -34,8 +33,8 @@ import zmq
 from bench.common import percentiles, row
 
 ROOT = Path(__file__).resolve().parent.parent
-TAKE = ROOT.parent / "shared" / "data" / "animface" / "JawMoCap.csv"
-LAYOUT = ROOT / "configs" / "layouts" / "animface.toml"
+TAKE = ROOT / "daemon" / "data" / "jaw.c3d"  # bundled: the AnimFace jaw take in mm, 41 markers, 60 Hz
+MODEL = ROOT / "daemon" / "data" / "jaw-model.npz"  # bundled model trained on it
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -217,20 +216,12 @@ def push_run(mode: str, speed: float, seconds: float, model_path: Path, rec) -> 
 
 
 def main() -> None:
-    if not TAKE.exists():
-        print(f"  skipped: {TAKE} not found")
-        return
-    from visemespace.daemon.layout import load_layout
-    from visemespace.daemon.model import train
+    from visemespace.daemon.model import Model
     from visemespace.drivers.recordings import load_recording
 
-    tmp = Path(tempfile.mkdtemp(prefix="bench-daemon-"))
-    layout = tmp / "animface-mm.toml"
-    layout.write_text(LAYOUT.read_text().replace('units = "cm"', 'units = "mm"'))
-    rec = load_recording(TAKE, assume_units="cm").converted("mm")
-    model = train([rec], load_layout(layout))[0]
-    model_path = tmp / "model.npz"
-    model.save(model_path)
+    rec = load_recording(TAKE)
+    model_path = MODEL
+    model = Model.load(model_path)
     print(f"  model: {len(model.labels)} markers, K={model.space.k}, {len(model.fap_map.numbers)} FAPs; "
           "source -> child (relay | daemon) -> subscriber, one host")
 

@@ -23,6 +23,7 @@ log = logging.getLogger(__name__)
 #: a coordinate farther than this from the origin (metres, converted to the model's units) is absurd
 ABSURD_METRES = 1000.0
 UNIT_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+_all = np.logical_and.reduce  # the ufunc itself: ndarray.all() goes through a Python wrapper
 
 
 class LabelMap:
@@ -42,10 +43,14 @@ class LabelMap:
         #: source units -> model units factor (1.0: none)
         self.scale = UNIT_MM[source_units] / UNIT_MM[units] if source_units else 1.0
         self._out = np.full((len(self.labels), 3), np.nan)
+        self._out_flat = self._out.reshape(-1)  # a view
+        self._src3 = np.zeros(0, dtype=np.intp)
         self._src_labels: tuple[str, ...] | None = None
         self._src = np.zeros(0, dtype=np.intp)
         self._dst = np.zeros(0, dtype=np.intp)
         self._tmp = np.zeros((0, 3))
+        self._abs = np.zeros_like(self._out)
+        self._complete = False
         self.missing: tuple[str, ...] = self.labels
         self.rejected = 0
         self.remaps = 0
@@ -56,8 +61,14 @@ class LabelMap:
         self._src = np.array([p[0] for p in pairs], dtype=np.intp)
         self._dst = np.array([p[1] for p in pairs], dtype=np.intp)
         self.missing = tuple(label for label in self.labels if label not in where)
+        #: every model label present: one ``take`` straight into the output (dst is then 0..n-1)
+        self._complete = not self.missing
+        #: flat indices into a source frame's (n, 3) positions: ``take`` without ``axis`` and with
+        #: ``mode="clip"`` (the indices are valid by construction) is the cheapest gather numpy has
+        self._src3 = (self._src[:, None] * 3 + np.arange(3)).ravel()
         self._out[:] = np.nan
         self._tmp = np.zeros((len(pairs), 3))
+        self._abs = np.zeros_like(self._out)
         self._src_labels = labels
         self.remaps += 1
         if self.missing:
@@ -72,7 +83,10 @@ class LabelMap:
     def apply(self, frame: MarkerFrame) -> np.ndarray:
         """(len(labels), 3) positions of ``frame`` in model order, NaN where missing/invalid/absurd.
 
-        The returned array is reused by the next call.
+        The returned array is reused by the next call. The common frame (every model label sent, every
+        marker valid, nothing absurd) costs four numpy calls and no allocation: one ``take`` into the
+        output, an all-valid check, ``abs`` into a scratch array and an ``fmax`` reduction (which skips
+        NaN gaps).
         """
         if frame.labels is not self._src_labels:
             if frame.labels != self._src_labels:
@@ -80,20 +94,25 @@ class LabelMap:
             else:
                 self._src_labels = frame.labels  # an equal tuple: compare by identity from now on
         out = self._out
-        dst = self._dst
         src = self._src
-        if self.scale != 1.0:
-            np.multiply(frame.positions[src], self.scale, out=self._tmp)
-            out[dst] = self._tmp
+        if self._complete:
+            frame.positions.take(self._src3, out=self._out_flat, mode="clip")
+            if self.scale != 1.0:
+                np.multiply(out, self.scale, out=out)
         else:
-            out[dst] = frame.positions[src]
-        valid = frame.valid[src]
-        if not valid.all():
-            out[dst[~valid]] = np.nan
-        # NaN compares False, so this flags only inf and absurd coordinates
-        bad = np.abs(out) > self.limit
-        if bad.any():
-            rows = bad.any(axis=1)
+            dst = self._dst
+            frame.positions.take(self._src3, out=self._tmp.reshape(-1), mode="clip")
+            if self.scale != 1.0:
+                np.multiply(self._tmp, self.scale, out=self._tmp)
+            out[dst] = self._tmp
+        if not _all(frame.valid):  # (rare) invalid markers become NaN, whatever their coordinates say
+            valid = frame.valid[src]
+            if not valid.all():
+                out[self._dst[~valid]] = np.nan
+        # fmax ignores NaN (gaps) and is NaN only when every coordinate is: this flags inf and absurd values
+        a = np.abs(out, out=self._abs)
+        if np.fmax.reduce(a, axis=None) > self.limit:
+            rows = (a > self.limit).any(axis=1)
             self.rejected += int(rows.sum())
             out[rows] = np.nan
         return out

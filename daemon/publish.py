@@ -91,10 +91,11 @@ class Publishers:
             faps: (n_fap,) int32 in ``numbers`` order; pcs: (K,) float64.
         """
         values = faps.tolist()
-        t_pub = time.time()
         if self.zmq is not None:
             t_pub = self.zmq.send_frame(seq, t_source, t_recv, self.numbers, values, pcs.tolist(), head,
                                         filled, residual_mm)
+        else:
+            t_pub = time.time()
         if self.osc is not None:
             self.osc.send_frame(seq, t_source, faps)
         if self.fap is not None:

@@ -29,6 +29,8 @@ log = logging.getLogger(__name__)
 SCHEMA_VERSION = 1
 TOPIC_FAP = b"fap"
 TOPIC_STATUS = b"status"
+_MORE = int(zmq.SNDMORE | zmq.NOBLOCK)  # plain ints: combining the enum flags per send costs microseconds
+_LAST = int(zmq.NOBLOCK)
 
 
 class PublishError(OSError):
@@ -104,6 +106,8 @@ class ZmqPublisher:
             self._sock.close(0)
             raise
         self._packer = msgpack.Packer(use_bin_type=True)
+        self._pack = self._packer.pack
+        self._send = self._sock.send
         self.sent = 0
         self.dropped = 0
         self.status_sent = 0
@@ -121,28 +125,42 @@ class ZmqPublisher:
         filled: Sequence[str],
         residual_mm: float,
     ) -> float:
-        """Publish one frame; returns its ``t_pub``."""
+        """Publish one frame; returns its ``t_pub``.
+
+        The map is :func:`fap_message`'s, built inline (this is the per-frame path): ``values`` and
+        ``pcs`` may be lists (from ``ndarray.tolist()``), which are packed as they are, not copied.
+        """
         t_pub = time.time()
-        payload = self._packer.pack(
-            fap_message(seq, t_source, t_recv, t_pub, numbers, values, pcs, head, filled, residual_mm)
-        )
-        if self._send(TOPIC_FAP, payload):
+        payload = self._pack({
+            "v": SCHEMA_VERSION,
+            "seq": seq,
+            "t_source": t_source,
+            "t_recv": t_recv,
+            "t_pub": t_pub,
+            "fap": dict(zip(numbers, values, strict=True)),
+            "pcs": pcs if type(pcs) is list else list(pcs),
+            "quality": {"head": head, "filled": filled if type(filled) is list else list(filled),
+                        "residual_mm": residual_mm},
+        })
+        try:
+            self._send(TOPIC_FAP, _MORE)
+            self._send(payload, _LAST)
+        except zmq.Again:
+            self.dropped += 1
+        else:
             self.sent += 1
         return t_pub
 
     def send_status(self, status: Mapping[str, Any]) -> None:
         """Publish a ``status`` message (any msgpack-able map)."""
-        if self._send(TOPIC_STATUS, self._packer.pack(dict(status))):
-            self.status_sent += 1
-
-    def _send(self, topic: bytes, payload: bytes) -> bool:
+        payload = self._pack(dict(status))
         try:
-            self._sock.send(topic, zmq.SNDMORE | zmq.NOBLOCK)
-            self._sock.send(payload, zmq.NOBLOCK)
+            self._send(TOPIC_STATUS, _MORE)
+            self._send(payload, _LAST)
         except zmq.Again:
             self.dropped += 1
-            return False
-        return True
+        else:
+            self.status_sent += 1
 
     def close(self) -> None:
         self._sock.close(0)

@@ -2,9 +2,9 @@
 
 Threads (each creates and closes the sockets it uses):
 
-- **capture** owns the driver: ``driver.read(0.05)`` in a loop, every frame appended to the raw capture
-  journal and put in the queue. It never waits for the worker: under overload the queue policy drops and
-  counts (``keep``: a large queue, a frame arriving at a full one is dropped as ``queue_full``;
+- **capture** (:mod:`.capture`) owns the driver: ``driver.read(0.05)`` in a loop, every frame appended
+  to the raw capture journal and put in the queue. It never waits for the worker: under overload the
+  queue policy drops and counts (``keep``: a large queue, a frame arriving at a full one is dropped as ``queue_full``;
   ``drop-oldest``: a short queue whose oldest frame makes room, counted as ``dropped``). No sleeps.
 - **worker** maps labels to the model's order (:class:`~.labelmap.LabelMap`), runs
   :meth:`Pipeline.process`, publishes (:class:`~.publish.Publishers`), swaps in a reloaded model or a
@@ -18,9 +18,7 @@ every socket (linger 0). ``request_stop()`` only sets a flag: safe from a signal
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import queue
 import sys
 import threading
 import time
@@ -29,8 +27,9 @@ from typing import Any
 import numpy as np
 import zmq
 
-from ..drivers import Driver, MarkerFrame, open_source
+from ..drivers import Driver, open_source
 from ..drivers.recordings.journal import JournalWriter
+from .capture import FrameQueue, capture_loop
 from .config import Config, journal_path
 from .control import ControlServer, NeutralRequest, ServiceCounters, status_message
 from .labelmap import LabelMap
@@ -41,66 +40,13 @@ from .sdnotify import Notifier
 
 log = logging.getLogger(__name__)
 
-READ_TIMEOUT = 0.05
+__all__ = ["FrameQueue", "Service", "ServiceError", "check_model", "load_model"]
+
 STATUS_INTERVAL = 1.0
-STALL_AFTER = 0.5
 
 
 class ServiceError(ValueError):
     """A daemon that cannot start: no source, no model, a model that does not fit the layout."""
-
-
-class FrameQueue:
-    """The bounded hand-over between capture and worker (a C ``SimpleQueue``: no Python-level locking).
-
-    One producer (capture) and one consumer (worker). ``put`` never blocks: at ``maxsize`` it drops the
-    oldest frame (``drop-oldest``, counted in ``dropped``) or the new one (``keep``, counted in ``full``).
-    """
-
-    _WAKE = None  # a wake-up marker (never a frame)
-
-    def __init__(self, maxsize: int, policy: str) -> None:
-        self.maxsize = maxsize
-        self.drop_oldest = policy == "drop-oldest"
-        self._q: queue.SimpleQueue[MarkerFrame | None] = queue.SimpleQueue()
-        self.dropped = 0
-        self.full = 0
-
-    def put(self, frame: MarkerFrame) -> None:
-        q = self._q
-        if q.qsize() >= self.maxsize:
-            if not self.drop_oldest:
-                self.full += 1
-                return
-            try:
-                if q.get_nowait() is not None:
-                    self.dropped += 1
-            except queue.Empty:
-                pass
-        q.put(frame)
-
-    def get_all(self, timeout: float) -> list[MarkerFrame]:
-        """Every waiting frame (oldest first), waiting up to ``timeout`` for the first."""
-        q = self._q
-        try:
-            first = q.get(timeout=timeout)
-        except queue.Empty:
-            return []
-        out = [first] if first is not None else []
-        while True:
-            try:
-                item = q.get_nowait()
-            except queue.Empty:
-                return out
-            if item is not None:
-                out.append(item)
-
-    def wake(self) -> None:
-        """Make a waiting ``get_all`` return now."""
-        self._q.put(self._WAKE)
-
-    def __len__(self) -> int:
-        return self._q.qsize()
 
 
 class Service:
@@ -234,7 +180,7 @@ class Service:
         if self._old_switch is not None:
             sys.setswitchinterval(self._old_switch)
             self._old_switch = None
-        if self._own_context:
+        if self._own_context and done:  # (a thread still running keeps its sockets: no destroy under it)
             self.context.destroy(linger=0)
         return done
 
@@ -244,94 +190,9 @@ class Service:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    # -- capture thread ----------------------------------------------------------------------------------
+    # -- capture thread (daemon/capture.py) ------------------------------------------------------------
     def _capture_main(self, ready: threading.Event, errors: list[BaseException]) -> None:
-        ready.set()
-        c = self.counters
-        driver = self.driver
-        journal = self.journal
-        frames_q = self.queue
-        stop = self._stop
-        last = time.monotonic()
-        stalled = False
-        said_waiting = False
-        reconnects = driver.stats.reconnects
-        try:
-            while not stop.is_set():
-                try:
-                    frame = driver.read(READ_TIMEOUT)
-                except Exception:  # a driver bug must not end the capture
-                    if stop.is_set():  # stop() closed the driver under a read (e.g. pyserial's TypeError)
-                        log.debug("driver %s raised while closing", driver.url.raw, exc_info=True)
-                        break
-                    c.capture_errors += 1
-                    log.exception("driver %s raised", driver.url.raw)
-                    stop.wait(0.1)
-                    continue
-                if frame is None:
-                    if journal is not None:
-                        try:
-                            journal.maybe_flush()
-                        except OSError as exc:
-                            self._journal_failed(journal, exc)
-                            journal = None
-                    now = time.monotonic()
-                    if not stalled and now - last > STALL_AFTER:
-                        stalled = True
-                        if c.frames_in:
-                            c.stalls += 1
-                            log.warning("no frames from %s for %.1f s", driver.url.raw, now - last)
-                        elif not said_waiting:
-                            said_waiting = True
-                            why = ("connected, no frames yet" if driver.connected
-                                   else "not reachable yet; retrying with backoff")
-                            log.warning("waiting for %s (%s)", driver.url.raw, why)
-                    c.source_idle = now - last if stalled else 0.0
-                    continue
-                now = time.monotonic()
-                if stalled or driver.stats.reconnects != reconnects:
-                    gap = now - last
-                    reconnects = driver.stats.reconnects
-                    c.source_idle = 0.0
-                    stalled = False
-                    if c.frames_in:  # (the wait for the very first frame is no interruption)
-                        c.interruptions += 1
-                        c.last_gap_s = gap
-                        log.info("frames from %s again after a %.2f s gap", driver.url.raw, gap)
-                last = now
-                if not frame.t_recv:
-                    frame.t_recv = time.time()
-                c.frames_in += 1
-                if journal is not None:
-                    if journal.rate is None and driver.rate:
-                        journal.rate = driver.rate
-                    try:
-                        journal.append(frame)
-                    except OSError as exc:
-                        self._journal_failed(journal, exc)
-                        journal = None
-                frames_q.put(frame)
-        except BaseException as exc:  # pragma: no cover - reported, then the service stops
-            log.exception("capture thread failed")
-            errors.append(exc)
-            self.failure = f"capture thread failed: {exc!r}"
-            stop.set()
-        finally:
-            driver.close()
-            if journal is not None:
-                try:
-                    journal.close()
-                except OSError as exc:
-                    log.error("closing the journal failed: %s", exc)
-            self._capture_done.set()
-            self.queue.wake()
-
-    def _journal_failed(self, journal: JournalWriter, exc: OSError) -> None:
-        """A journal write failed (disk full ...): stop recording, keep streaming."""
-        self.counters.journal_error = f"{journal.path}: {exc}"
-        log.error("journal write failed, recording stopped (the stream goes on): %s: %s", journal.path, exc)
-        with contextlib.suppress(OSError):
-            journal.close()
+        capture_loop(self, ready, errors)
 
     # -- worker thread -----------------------------------------------------------------------------------
     def _worker_main(self, ready: threading.Event, errors: list[BaseException]) -> None:
@@ -387,8 +248,9 @@ class Service:
                     continue
                 t_pub = publish(frame.seq, frame.t_source, frame.t_recv, res.faps, res.pcs, res.head,
                                 res.filled, res.residual * mm)
-                lat[c.frames_out & mask] = t_pub - frame.t_recv
-                c.frames_out += 1
+                n_out = c.frames_out
+                lat[n_out & mask] = t_pub - frame.t_recv
+                c.frames_out = n_out + 1
                 if res.filled:
                     c.filled += 1
                 if res.head != "ok":
@@ -396,8 +258,9 @@ class Service:
                         c.head_held += 1
                     else:
                         c.head_lost += 1
-            # between frames: swaps requested by the control thread
-            swap = self._take_swap()
+            # between frames: swaps requested by the control thread (two attribute reads, no lock, when
+            # none is pending: each is one reference, written whole by the control thread)
+            swap = self._take_swap() if self._pending_model is not None or self._neutral is not None else None
             if swap is not None:
                 model = swap
                 pipeline = Pipeline(model, hold_time=self.config.pipeline.hold_time)

@@ -349,3 +349,34 @@ def test_file_source_end_to_end_fap_file_and_journal_equal_offline(tmp_path: Pat
     back = read_journal(tmp_path / "j.vsj")
     np.testing.assert_array_equal(back.positions, rec.positions)
     assert back.units == rec.units == "cm"
+
+
+def test_labelmap_reorders_scales_and_blanks_invalid_and_absurd_markers() -> None:
+    from visemespace.daemon.labelmap import LabelMap
+
+    model_labels = ("c", "a", "d", "b")
+    src_labels = ("a", "b", "x", "c", "d")
+    rng = np.random.default_rng(3)
+    lm = LabelMap(model_labels, units="mm", source_units="cm")
+    for k in range(50):
+        pos = rng.normal(scale=20.0, size=(5, 3))
+        if k % 5 == 1:
+            pos[3] = np.nan  # "c" occluded
+        if k % 5 == 2:
+            pos[1, 2] = 1e9  # "b" absurd (1e10 mm after scaling: beyond 1000 m)
+        if k % 5 == 3:
+            pos[4, 0] = np.inf  # "d": from_positions marks it invalid
+        if k % 5 == 4:
+            pos[2] = 1e12  # "x" absurd, but the model does not use it
+        frame = MarkerFrame.from_positions(k, src_labels, pos)
+        got = lm.apply(frame)
+        want = pos[[3, 0, 4, 1]] * 10.0
+        want[~np.isfinite(want).all(axis=1)] = np.nan
+        want[(np.abs(want) > 1e6).any(axis=1)] = np.nan
+        np.testing.assert_array_equal(got, want, err_msg=f"frame {k}")
+    assert lm.rejected == 10 and lm.missing == () and lm.remaps == 1
+    # a source without "d": that row stays NaN, the others still map
+    frame = MarkerFrame.from_positions(99, ("b", "c", "a"), np.arange(9.0).reshape(3, 3))
+    got = lm.apply(frame)
+    np.testing.assert_array_equal(got, [[30, 40, 50], [60, 70, 80], [np.nan] * 3, [0, 10, 20]])
+    assert lm.missing == ("d",) and lm.remaps == 2
