@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import pytest
@@ -138,6 +139,44 @@ def test_shipped_configs_load(name: str) -> None:
         pytest.skip(f"{path} not written yet")
     cfg = load_config(path)
     assert cfg.source.url.split(":", 1)[0] == ("file" if name == "demo" else name)
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_config_loads(path: Path) -> None:
+    cfg = load_config(path)
+    assert cfg.source.url and cfg.path == path
+    if cfg.source.layout is not None:
+        assert cfg.source.layout.is_file(), f"{path.name}: layout {cfg.source.layout} does not exist"
+
+
+@pytest.mark.parametrize("name", ["demo", "file"])
+def test_demo_and_file_configs_run_on_a_fresh_clone(name: str) -> None:
+    """They point at the bundled take, layout and model: a Service starts from them and streams."""
+    from dataclasses import replace
+
+    from visemespace.daemon.client import FapFrame, Subscriber
+    from visemespace.daemon.config import ControlConfig, OscConfig
+    from visemespace.daemon.service import Service
+
+    cfg = load_config(CONFIGS / f"{name}.toml")
+    take = Path(cfg.source.url.removeprefix("file://").split("?")[0])
+    assert take.is_file() and cfg.model.path is not None and cfg.model.path.is_file()
+    # loopback ports the OS picks, no OSC datagrams and no .fap file from a test
+    cfg = replace(cfg, zmq=replace(cfg.zmq, endpoint="tcp://127.0.0.1:0"),
+                  control=ControlConfig(endpoint="tcp://127.0.0.1:0"), osc=OscConfig(enabled=False),
+                  fap=replace(cfg.fap, enabled=False))
+    svc = Service(cfg).start()  # loads the model and checks it against the layout
+    try:
+        with Subscriber(svc.endpoints["zmq"]) as sub:
+            got = []
+            deadline = time.monotonic() + 20
+            while len(got) < 10 and time.monotonic() < deadline:
+                msg = sub.recv(timeout=0.5)
+                if isinstance(msg, FapFrame):
+                    got.append(msg)
+        assert len(got) == 10 and set(got[0].faps) == set(svc.model.fap_map.numbers)
+    finally:
+        assert svc.stop()
 
 
 def test_relative_file_url_resolves_against_the_config(tmp_path: Path) -> None:
