@@ -122,7 +122,7 @@ def test_default_and_frozen() -> None:
     assert cfg.source.url == "file://a.csv" and cfg.model.path == Path("m.npz")
     assert cfg.zmq.endpoint == "tcp://127.0.0.1:*"
     with pytest.raises(AttributeError):
-        cfg.zmq = ZmqConfig()  # type: ignore[misc]
+        cfg.zmq = ZmqConfig()  # type: ignore[misc, unused-ignore]
     with pytest.raises(ConfigError, match="unknown config section"):
         Config.default(bogus=1)
 
@@ -168,7 +168,7 @@ def test_demo_and_file_configs_run_on_a_fresh_clone(name: str) -> None:
     svc = Service(cfg).start()  # loads the model and checks it against the layout
     try:
         with Subscriber(svc.endpoints["zmq"]) as sub:
-            got = []
+            got: list[FapFrame] = []
             deadline = time.monotonic() + 20
             while len(got) < 10 and time.monotonic() < deadline:
                 msg = sub.recv(timeout=0.5)
