@@ -9,7 +9,9 @@ packet took before the fast path).
 Push: a simulator in its own process (as a real Vicon server is) serves a synthetic 17-marker stream
 paced at increasing rates for ``--seconds`` each; a driver in ServerPush mode reads it. Lossless means
 every frame number arrived, in order, and the simulator skipped none; the search stops at the first rate
-that loses frames. Run: ``.venv/bin/python -m bench.bench_vicon [--seconds S]``.
+that loses frames. A short run can be lossless while the driver falls behind and catches up from the
+simulator's quarter-second ring, so the rate it received at is printed too, and "sustained" also asks for
+at least 98 % of the offered rate. Run: ``.venv/bin/python -m bench.bench_vicon [--seconds S]``.
 """
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ from visemespace.drivers.vicon import ViconDriver, ViconStream
 from visemespace.simulators.vicon import ViconSimulator
 
 ROOT = Path(__file__).resolve().parent.parent
-RATES = (2000.0, 5000.0, 10000.0, 15000.0, 20000.0, 30000.0)
+RATES = (2000.0, 5000.0, 10000.0, 15000.0, 20000.0, 30000.0, 40000.0)
+KEPT_UP = 0.98  # "sustained": lossless and received at >= 98 % of the offered rate (not caught up from the ring)
 
 
 def recording(n_markers: int, n_frames: int = 10, rate: float = 100.0) -> Recording:
@@ -89,9 +92,9 @@ def serve(rate: float, seconds: float) -> None:
     total = int(rate * seconds)
 
     def source(stop: threading.Event) -> Iterator[tuple[int, float, np.ndarray]]:
-        while not sim.clients and not stop.wait(0.005):
-            pass
-        stop.wait(0.2)  # let the client's RequestFrame{1} arrive: ServerPush from frame 0
+        give_up = time.monotonic() + 10.0
+        while not sim.requests and time.monotonic() < give_up and not stop.wait(0.002):
+            pass  # ServerPush starts at the latest frame: wait for the client's RequestFrame{1}
         t0 = time.monotonic()
         seq = 0
         while seq < total and not stop.is_set():
@@ -161,7 +164,8 @@ def main(argv: list[str] | None = None) -> None:
         row(f"{n} markers ({len(steady)} B/packet) driver frames/s", rate, "f/s", base, "tcp read")
         row(f"{n} markers full parser (handle_full) frames/s", full, "f/s", rate, "driver fast path")
     print(f"ServerPush: simulator process -> driver on loopback, {args.seconds:g} s per rate (17 markers)")
-    best = 0.0
+    best = sustained = 0.0
+    keeping_up = True
     for rate in RATES:
         ok, received = push_lossless(rate, args.seconds)
         row(f"push at {rate:.0f} Hz: lossless (1 = yes)", 1.0 if ok else 0.0, "")
@@ -169,7 +173,11 @@ def main(argv: list[str] | None = None) -> None:
         if not ok:
             break
         best = rate
+        keeping_up = keeping_up and received >= KEPT_UP * rate
+        if keeping_up:
+            sustained = rate
     row("highest lossless ServerPush rate", best, "Hz", 10_000.0, "target")
+    row("highest sustained lossless rate (>= 98 % received)", sustained, "Hz", 10_000.0, "target")
 
 
 if __name__ == "__main__":
