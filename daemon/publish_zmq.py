@@ -33,6 +33,20 @@ _MORE = int(zmq.SNDMORE | zmq.NOBLOCK)  # plain ints: combining the enum flags p
 _LAST = int(zmq.NOBLOCK)
 
 
+def _key(name: str) -> bytes:
+    return msgpack.packb(name, use_bin_type=True)
+
+
+# the constant parts of the packed fap map, in fap_message's key order (a fixmap of 8 entries)
+_K_SEQ = b"\x88" + _key("v") + msgpack.packb(SCHEMA_VERSION) + _key("seq")
+_K_T_SOURCE = _key("t_source")
+_K_T_RECV = _key("t_recv")
+_K_T_PUB = _key("t_pub")
+_K_FAP = _key("fap")
+_K_PCS = _key("pcs")
+_K_QUALITY = _key("quality")
+
+
 class PublishError(OSError):
     """A publisher that cannot start (e.g. its port is in use)."""
 
@@ -107,6 +121,7 @@ class ZmqPublisher:
             raise
         self._packer = msgpack.Packer(use_bin_type=True)
         self._pack = self._packer.pack
+        self._pack_pairs = self._packer.pack_map_pairs
         self._send = self._sock.send
         self.sent = 0
         self.dropped = 0
@@ -127,21 +142,21 @@ class ZmqPublisher:
     ) -> float:
         """Publish one frame; returns its ``t_pub``.
 
-        The map is :func:`fap_message`'s, built inline (this is the per-frame path): ``values`` and
-        ``pcs`` may be lists (from ``ndarray.tolist()``), which are packed as they are, not copied.
+        This is the per-frame path, so the payload is assembled from pre-packed pieces rather than by
+        packing a fresh :func:`fap_message` dict: the map header and keys are constant bytes, the values
+        are packed one by one and the ``fap`` map goes through ``pack_map_pairs``. The bytes are exactly
+        those of ``packb(fap_message(...))`` (a test holds them equal); nothing is copied from the lists
+        ``ndarray.tolist()`` gave.
         """
         t_pub = time.time()
-        payload = self._pack({
-            "v": SCHEMA_VERSION,
-            "seq": seq,
-            "t_source": t_source,
-            "t_recv": t_recv,
-            "t_pub": t_pub,
-            "fap": dict(zip(numbers, values, strict=True)),
-            "pcs": pcs if type(pcs) is list else list(pcs),
-            "quality": {"head": head, "filled": filled if type(filled) is list else list(filled),
-                        "residual_mm": residual_mm},
-        })
+        pack = self._pack
+        payload = b"".join((
+            _K_SEQ, pack(seq), _K_T_SOURCE, pack(t_source), _K_T_RECV, pack(t_recv), _K_T_PUB, pack(t_pub),
+            _K_FAP, self._pack_pairs(list(zip(numbers, values, strict=True))),
+            _K_PCS, pack(pcs if type(pcs) is list else list(pcs)),
+            _K_QUALITY, pack({"head": head, "filled": filled if type(filled) is list else list(filled),
+                              "residual_mm": residual_mm}),
+        ))
         try:
             self._send(TOPIC_FAP, _MORE)
             self._send(payload, _LAST)

@@ -253,3 +253,30 @@ def test_streamed_fap_file_reads_with_the_core_reader(tmp_path: Path) -> None:
     # the same frames through the core's batch writer give the same lines after the header
     write_fap(tmp_path / "b.fap", NUMBERS, values, 60.0, name="s")
     assert (tmp_path / "s.fap").read_text().splitlines()[1:] == (tmp_path / "b.fap").read_text().splitlines()[1:]
+
+
+def test_composed_fap_payload_is_byte_identical_to_packing_fap_message(ctx: zmq.Context) -> None:
+    """send_frame assembles the payload from pre-packed pieces; the bytes must be packb(fap_message(...))."""
+    import msgpack
+    import numpy as np
+
+    pub = ZmqPublisher("tcp://127.0.0.1:0", hwm=0, context=ctx)
+    sent: list[bytes] = []
+    pub._send = lambda data, flags: sent.append(bytes(data))
+    try:
+        rng = np.random.default_rng(5)
+        numbers = tuple(range(3, 69))
+        cases = [  # every msgpack int width, None and float times, empty and full quality lists
+            (0, None, 0.0, rng.integers(-40, 200, len(numbers)), [], "lost", (), float("nan")),
+            (2**40, 1.5, 1.7e9, rng.integers(-2**31, 2**31 - 1, len(numbers)), [0.5] * 12, "ok", ["a", "b"], 0.25),
+            (7, -3.0, 1.7e9, rng.integers(-300, 70000, len(numbers)), [-1e300, 2.0], "held", ("lip",), 1e-9),
+        ]
+        for seq, t_source, t_recv, faps, pcs, head, filled, res in cases:
+            t_pub = pub.send_frame(seq, t_source, t_recv, numbers, faps.tolist(), pcs, head, filled, res)
+            want = msgpack.packb(fap_message(seq, t_source, t_recv, t_pub, numbers, faps.tolist(), pcs, head,
+                                             filled, res), use_bin_type=True)
+            assert sent[-2] == b"fap" and sent[-1] == want
+        with pytest.raises(ValueError):
+            pub.send_frame(1, None, 0.0, numbers, [1, 2], [], "ok", (), 0.0)
+    finally:
+        pub.close()
