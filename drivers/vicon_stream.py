@@ -6,10 +6,11 @@ ways that give the same frames and the same state:
 - the **full path** (:meth:`ViconStream.handle_full`) decodes every object into Python values and
   rebuilds the static and dynamic sets as the SDK does;
 - the **fast path** (tried first by :meth:`ViconStream.handle`) covers the steady-state frame packet:
-  it walks the object headers with one precompiled ``struct``, checks that the statics it carries are
-  byte-identical to the last applied ones (then the rules leave the static set as it is), decodes
-  LabeledRecons with one structured ``np.frombuffer`` and maps them to columns through a lookup cached by
-  the bytes of the records' (SubjectID, MarkerID) pairs. Timecode and LatencyInfo are checked for shape
+  it finds the objects through the packet's shape (:mod:`.vicon_layout`: the headers walked once per
+  shape with one precompiled ``struct``, later bodies of that shape recognised with one ``unpack_from``),
+  checks that the statics it carries are byte-identical to ones known to leave the static set as it is,
+  decodes LabeledRecons with one structured ``np.frombuffer`` and maps them to columns through a lookup
+  cached by the bytes of the records' (SubjectID, MarkerID) pairs. Timecode and LatencyInfo are checked for shape
   and decoded only when read; the dynamic set is rebuilt from the kept body only if a later packet needs
   it (``Contents.EnumsUnchanged`` naming a dynamic type). Anything else - new or changed statics,
   ObjectEnums, a repeated dynamic type, a malformed object - goes to the full path, which raises the
@@ -22,7 +23,6 @@ buffers); the ``labels`` tuple is the same object until SubjectInfo changes.
 from __future__ import annotations
 
 import logging
-import struct
 import time
 
 import numpy as np
@@ -30,6 +30,7 @@ import numpy as np
 from . import vicon_codec as vc
 from .base import DriverStats
 from .frame import MarkerFrame
+from .vicon_layout import Layout, walk
 
 log = logging.getLogger(__name__)
 
@@ -41,19 +42,10 @@ LAYOUT_CACHE = 64  # packet layouts remembered, by body length
 RECON_KEY_POS = np.dtype(
     {"names": ["key", "pos"], "formats": ["<u8", ("<f8", (3,))], "offsets": [0, 16], "itemsize": 116}
 )
-_unpack_header = vc.HEADER.unpack_from
 _unpack_u32 = vc.U32.unpack_from
 _unpack_u64 = vc.U64.unpack_from
 _SLOW = object()  # the fast path's "not mine: use the full path"
-#: dynamic objects kept as raw bytes: their payload is never malformed, the fast path only notes them
-_RAW_DYNAMIC = vc.DYNAMIC_ENUMS - {
-    vc.FRAME_INFO, vc.TIMECODE, vc.LATENCY_INFO, vc.LABELED_RECONS, vc.UNLABELED_RECONS,
-    vc.HARDWARE_FRAME_INFO, vc.FRAME_RATE_INFO,
-}  # fmt: skip
 _STATIC = vc.STATIC_ENUMS
-_DYNAMIC = vc.DYNAMIC_ENUMS
-_FRAME_INFO, _LABELED_RECONS, _TIMECODE, _LATENCY_INFO = vc.FRAME_INFO, vc.LABELED_RECONS, vc.TIMECODE, vc.LATENCY_INFO
-_UNLABELED_RECONS, _CONTENTS, _PING, _OBJECT_ENUMS = vc.UNLABELED_RECONS, vc.CONTENTS, vc.PING, vc.OBJECT_ENUMS
 _NO_UNCHANGED: frozenset[int] = frozenset()
 _all_rows = np.logical_and.reduce
 
@@ -121,7 +113,7 @@ class ViconStream:
         self._keys = np.zeros(0, np.uint64)
         self._cols = np.zeros(0, np.intp)
         self._col_cache: dict[bytes, tuple[np.ndarray, np.ndarray, bool]] = {}
-        self._layouts: dict[int, _Layout] = {}
+        self._layouts: dict[int, Layout] = {}
         self._missing = Throttle(5.0)
 
     def reset(self) -> None:
@@ -224,7 +216,7 @@ class ViconStream:
         """The steady-state packet without per-object decoding; ``_SLOW`` when the full path must do it."""
         lay = self._layouts.get(len(body))
         if lay is None or lay.words.unpack_from(body) != lay.values:
-            lay = _walk(body)
+            lay = walk(body)
             if lay is None:
                 return _SLOW
             if len(self._layouts) >= LAYOUT_CACHE:
@@ -395,113 +387,6 @@ class ViconStream:
             valid[col[hit]] = np.isfinite(pos).all(axis=1)  # a NaN from the wire is a gap too
         rate = self.rate
         return MarkerFrame(frame_id, frame_id / rate if rate else None, t_recv, self.labels, positions, valid)
-
-
-class _Layout:
-    """Where the objects of one packet shape sit, and the words that identify the shape.
-
-    ``words`` unpacks, in one call, every object header plus the counts and string lengths the fast
-    path validated (LabeledRecons and UnlabeledRecons counts, LatencyInfo count and name lengths); a body
-    of the same length whose words equal ``values`` has the same objects at the same offsets, all valid.
-    """
-
-    __slots__ = ("words", "values", "offsets", "statics", "pings", "is_frame")
-
-    def __init__(self, marks: list[int], body: bytes, offsets: tuple[int, ...],
-                 statics: tuple[tuple[int, int, int], ...], pings: tuple[int, ...],
-                 is_frame: bool) -> None:  # fmt: skip
-        fmt, at = ["<"], 0
-        for mark in sorted(marks):
-            fmt.append(f"{mark - at}xI" if mark > at else "I")
-            at = mark + 4
-        self.words = struct.Struct("".join(fmt))
-        self.values = self.words.unpack_from(body)
-        self.offsets = offsets
-        self.statics = statics
-        self.pings = pings
-        self.is_frame = is_frame
-
-
-def _walk(body: bytes) -> _Layout | None:
-    """Walk the object headers of ``body``: its layout, or None when the full path must handle it."""
-    n = len(body)
-    pos = 0
-    fi = tc = lat = lat_end = lr = ur = ct = ct_end = -1
-    statics: list[tuple[int, int, int]] = []
-    pings: list[int] = []
-    marks: list[int] = []
-    raw_dynamic = False
-    while pos < n:
-        if n - pos < 8:
-            return None
-        enum, length = _unpack_header(body, pos)
-        marks += (pos, pos + 4)
-        pos += 8
-        end = pos + length
-        if end > n:
-            return None
-        if enum == _FRAME_INFO:
-            if fi >= 0 or length < 4:
-                return None
-            fi = pos
-        elif enum == _LABELED_RECONS:
-            if lr >= 0 or length < 4 or _unpack_u32(body, pos)[0] * 116 > length - 4:
-                return None
-            lr = pos
-            marks.append(pos)
-        elif enum == _TIMECODE:
-            if tc >= 0 or length < 17:
-                return None
-            tc = pos
-        elif enum == _LATENCY_INFO:
-            if lat >= 0 or not _latency_marks(body, pos, end, marks):
-                return None
-            lat, lat_end = pos, end
-        elif enum == _UNLABELED_RECONS:
-            if ur >= 0 or length < 4 or _unpack_u32(body, pos)[0] * 108 > length - 4:
-                return None
-            ur = pos
-            marks.append(pos)
-        elif enum == _CONTENTS:
-            if ct >= 0:
-                return None
-            ct, ct_end = pos, end
-        elif enum in _STATIC:
-            statics.append((enum, pos, end))
-        elif enum == _PING:
-            if length < 8:
-                return None
-            pings.append(pos)
-        elif enum in _RAW_DYNAMIC:
-            raw_dynamic = True
-        elif enum == _OBJECT_ENUMS or enum in _DYNAMIC:
-            return None
-        pos = end
-    is_frame = fi >= 0 or lr >= 0 or tc >= 0 or lat >= 0 or ur >= 0 or raw_dynamic
-    if is_frame and fi < 0:
-        return None
-    offsets = (fi, tc, lat, lat_end, lr, ur, ct, ct_end)
-    return _Layout(marks, body, offsets, tuple(statics), tuple(pings), is_frame)
-
-
-def _latency_marks(body: bytes, pos: int, end: int, marks: list[int]) -> bool:
-    """Whether LatencyInfo at ``body[pos:end]`` decodes (u32 count, then (string, f64) per sample);
-    adds the offsets of its count and name lengths to ``marks``."""
-    if end - pos < 4:
-        return False
-    count = _unpack_u32(body, pos)[0]
-    if count * 12 > end - pos - 4:
-        return False
-    marks.append(pos)
-    pos += 4
-    for _ in range(count):
-        if pos + 4 > end:
-            return False
-        marks.append(pos)
-        pos += 12 + _unpack_u32(body, pos)[0]
-        if pos > end:
-            return False
-    return True
 
 
 def _copy_unchanged(types: frozenset[int], old: dict[int, list], new: dict[int, list]) -> None:
