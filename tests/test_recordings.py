@@ -453,3 +453,36 @@ def test_trc_errors(tmp_path: Path, edit, message: str) -> None:
     p.write_text(edit(TRC))
     with pytest.raises(RecordingError, match=message):
         read_trc(p)
+
+
+def test_c3d_file_that_crashes_ezc3d_does_not_take_the_process_down(tmp_path: Path) -> None:
+    xyz = _grid()
+    raw = bytearray(build_c3d(xyz, ["A", "B", "C"]))
+    at = raw.find(b"UNITS")
+    raw[at - 1] = 0xEC  # the record's group byte: UNITS turns into a group declaration (id 20)
+    p = tmp_path / "crash.c3d"
+    p.write_bytes(bytes(raw))
+    rec = read_c3d(p)  # ezc3d 1.7 segfaults on this file; it runs in a child process
+    assert np.array_equal(rec.positions, xyz) and rec.labels == ("A", "B", "C")
+    builtin = [w for w in rec.warnings if "built-in reader" in w]
+    assert not builtin or "ezc3d crashed (signal" in builtin[0] or "ezc3d refused" in builtin[0]
+
+
+def test_c3d_random_damage_gives_a_recording_or_a_recording_error(tmp_path: Path) -> None:
+    base = build_c3d(_grid(), ["A", "B", "C"])
+    rng = np.random.default_rng(20261213)
+    p = tmp_path / "fuzz.c3d"
+    outcomes = {"read": 0, "error": 0}
+    for _ in range(25):
+        raw = bytearray(base)
+        for i in rng.integers(0, 1100, size=rng.integers(1, 4)):
+            raw[int(i)] = int(rng.integers(0, 256))
+        p.write_bytes(bytes(raw))
+        try:
+            rec = read_c3d(p)
+        except RecordingError:
+            outcomes["error"] += 1
+        else:
+            assert rec.positions.shape[2] == 3
+            outcomes["read"] += 1
+    assert outcomes["read"] > 0

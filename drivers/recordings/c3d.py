@@ -7,11 +7,11 @@ Reading:
   header's first frame, minus 1 (C3D counts from 1);
 - a point whose residual word is negative, or whose coordinates are all exactly zero, is a gap (NaN).
 
-Real exports are sometimes non-conforming. Before ezc3d runs, the header and parameter section are
-scanned here (``scan_c3d``) and what is odd is reported (missing ``ANALOG`` / ``FORCE_PLATFORM`` groups,
-a parameter-block count that does not match, missing ``POINT:UNITS`` ...). If ezc3d refuses the file,
-or the scan finds damage of a kind that crashes ezc3d outright (a parameter running past its record, a
-reversed frame range), the points are read by the built-in reader (float and integer data, Intel and MIPS
+Real exports are sometimes non-conforming. The header and parameter section are first scanned here
+(``scan_c3d``) and what is odd is reported (no ``ANALOG`` / ``FORCE_PLATFORM`` group, a wrong parameter
+block count, no ``POINT:UNITS`` ...). ezc3d then runs in a child process, because some damaged files crash
+it (a segfault, not an exception); damage of kinds known to crash it is not handed to it at all. When
+ezc3d refuses or crashes, the built-in reader reads the points (float and integer data, Intel and MIPS
 byte order). Every such step adds a line to ``Recording.warnings`` and logs a warning.
 
 Writing (``write_c3d``) goes through ezc3d: float data, ``POINT:UNITS``/``RATE``/``LABELS``, the first
@@ -20,8 +20,12 @@ frame number in the header, residual -1 for gaps.
 
 from __future__ import annotations
 
+import json
 import logging
 import struct
+import subprocess
+import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,13 +37,14 @@ from . import UNIT_SCALE, Recording, RecordingError
 log = logging.getLogger(__name__)
 
 BLOCK = 512
+EZC3D_TIMEOUT = 60.0  # seconds for the ezc3d child process
 PARAMETER_KEY = 0x50
 PROCESSORS = {84: "Intel", 85: "DEC", 86: "MIPS"}
-_UNIT_NAMES = {
-    "mm": "mm", "millimeter": "mm", "millimeters": "mm", "millimetre": "mm", "millimetres": "mm",
-    "cm": "cm", "centimeter": "cm", "centimeters": "cm", "centimetre": "cm", "centimetres": "cm",
-    "m": "m", "meter": "m", "meters": "m", "metre": "m", "metres": "m",
-}  # fmt: skip
+_UNIT_NAMES = {"mm": "mm", "cm": "cm", "m": "m"} | {
+    f"{prefix}{spelling}": short
+    for prefix, short in (("milli", "mm"), ("centi", "cm"), ("", "m"))
+    for spelling in ("meter", "meters", "metre", "metres")
+}
 
 
 @dataclass
@@ -194,10 +199,11 @@ def scan_c3d(raw: bytes) -> C3DScan:
 
 def _first(value: Any) -> float | None:
     """First number of a parameter value, or None."""
-    if value is None:
+    try:
+        arr = np.asarray(value, dtype=np.float64).ravel()
+    except (TypeError, ValueError):  # text where a number belongs
         return None
-    arr = np.asarray(value, dtype=np.float64).ravel()
-    return float(arr[0]) if arr.size else None
+    return float(arr[0]) if arr.size and np.isfinite(arr[0]) else None
 
 
 def _labels(groups: dict[str, dict[str, Any]], n_points: int, warnings: list[str]) -> tuple[str, ...]:
@@ -251,7 +257,7 @@ def _units(groups: dict[str, dict[str, Any]], assume: str | None, warnings: list
 def _first_frame(groups: dict[str, dict[str, Any]], header_first: int) -> int:
     """0-based number of the first frame: TRIAL:ACTUAL_START_FIELD (two 16-bit words) or the header."""
     field_ = groups.get("TRIAL", {}).get("ACTUAL_START_FIELD")
-    if field_ is not None and len(field_) >= 1:
+    if field_ is not None and _first(field_) is not None:
         words = np.asarray(field_, dtype=np.float64).astype(np.int64) & 0xFFFF
         start = int(words[0] + (words[1] << 16 if len(words) > 1 else 0))
         if start >= 1:
@@ -273,6 +279,8 @@ def _read_points_builtin(raw: bytes, scan: C3DScan) -> tuple[np.ndarray, np.ndar
         raise RecordingError("the built-in C3D reader does not read DEC (VAX) floats")
     h = scan.header
     n_points = int(_first(scan.param("POINT", "USED")) or h["points"])
+    if n_points < 0:
+        raise RecordingError(f"POINT:USED is {n_points}")
     scale = _first(scan.param("POINT", "SCALE"))
     scale = h["scale"] if scale is None else scale
     start_block = int(_first(scan.param("POINT", "DATA_START")) or h["data_start"])
@@ -298,12 +306,73 @@ def _read_points_builtin(raw: bytes, scan: C3DScan) -> tuple[np.ndarray, np.ndar
     return xyz, residual
 
 
-def _ezc3d_params(c: Any) -> dict[str, dict[str, Any]]:
-    groups: dict[str, dict[str, Any]] = {}
-    for gname in c["parameters"]:
-        group = c["parameters"][gname]
-        groups[gname] = {p: group[p]["value"] for p in group if p != "__METADATA__"}
-    return groups
+class _EzC3DFailed(Exception):
+    """ezc3d raised, or crashed, on a file."""
+
+
+# Run in a child process: ezc3d does not always raise on a damaged file, some take the process down.
+_CHILD = r"""
+import json, sys
+import numpy as np
+import ezc3d
+try:
+    c = ezc3d.c3d(sys.argv[1])
+except Exception as exc:
+    sys.stderr.write(f"{type(exc).__name__}: {exc}")
+    sys.exit(3)
+groups = {}
+for g in c["parameters"]:
+    grp = c["parameters"][g]
+    groups[g] = {}
+    for k in grp:
+        if k == "__METADATA__":
+            continue
+        v = grp[k]["value"]
+        groups[g][k] = list(v) if isinstance(v, list) else np.asarray(v, dtype=float).ravel().tolist()
+res = np.asarray(c["data"]["meta_points"]["residuals"], dtype=float)
+np.savez(sys.argv[2], points=np.asarray(c["data"]["points"], dtype=float), residuals=res,
+         groups=np.array(json.dumps(groups)), rate=float(c["header"]["points"]["frame_rate"]),
+         first=int(c["header"]["points"]["first_frame"]))
+"""
+
+
+def _read_with_ezc3d(
+    path: Path,
+) -> tuple[np.ndarray, np.ndarray, dict[str, dict[str, Any]], float, float]:
+    """(xyz (n_frames, n, 3), residual (n_frames, n), parameters, header rate, 1-based first frame).
+
+    ezc3d runs in a child process (about 0.15 s) so that a file that crashes it cannot take this
+    process down.
+
+    Raises:
+        _EzC3DFailed: ezc3d raised, crashed, or did not finish.
+    """
+    with tempfile.TemporaryDirectory(prefix="vs-c3d-") as tmp:
+        out = Path(tmp) / "points.npz"
+        try:
+            proc = subprocess.run(
+                [sys.executable, "-c", _CHILD, str(path), str(out)],
+                capture_output=True,
+                text=True,
+                timeout=EZC3D_TIMEOUT,
+                check=False,
+            )
+        except subprocess.TimeoutExpired:
+            raise _EzC3DFailed(f"ezc3d did not finish within {EZC3D_TIMEOUT:g} s") from None
+        if proc.returncode == 3:
+            raise _EzC3DFailed(f"ezc3d refused the file: {proc.stderr.strip()}")
+        if proc.returncode != 0 or not out.exists():
+            how = f"signal {-proc.returncode}" if proc.returncode < 0 else f"exit status {proc.returncode}"
+            detail = proc.stderr.strip().splitlines()[-1:] if proc.stderr.strip() else []
+            raise _EzC3DFailed(f"ezc3d crashed ({how}{': ' + detail[0] if detail else ''})")
+        with np.load(out, allow_pickle=False) as z:
+            pts = z["points"]  # (4, n_points, n_frames)
+            res = z["residuals"]
+            groups = json.loads(str(z["groups"]))
+            rate, first = float(z["rate"]), float(z["first"]) + 1  # ezc3d counts from 0
+    xyz = np.transpose(pts[:3], (2, 1, 0))
+    residual = res[0].T if res.size else np.zeros(xyz.shape[:2])
+    return xyz, residual, groups, rate, first
 
 
 def read_c3d(path: str | Path, *, assume_units: str | None = None) -> Recording:
@@ -327,25 +396,13 @@ def read_c3d(path: str | Path, *, assume_units: str | None = None) -> Recording:
     header_rate = header_first = 0.0
     error = ""
     if scan.unsafe:
-        # ezc3d 1.7 dereferences such damage and takes the process down (seen in fuzzing), so the
-        # built-in reader alone reads these. Not retried with ignore_bad_formatting either: that option
-        # crashes on a reversed frame range.
+        # Known to crash ezc3d 1.7 (seen in fuzzing): not even handed to the child process.
         error = "not handed to ezc3d, which crashes on: " + "; ".join(scan.unsafe)
     else:
-        import ezc3d
-
         try:
-            c = ezc3d.c3d(str(p))
-        except Exception as exc:  # ezc3d raises OSError/RuntimeError/IndexError/... for malformed files
-            error = f"ezc3d refused the file: {type(exc).__name__}: {exc}"
-        else:
-            pts = np.asarray(c["data"]["points"], dtype=np.float64)  # (4, n_points, n_frames)
-            xyz = np.transpose(pts[:3], (2, 1, 0))
-            res = np.asarray(c["data"]["meta_points"]["residuals"], dtype=np.float64)
-            residual = res[0].T if res.size else np.zeros(xyz.shape[:2])
-            groups = _ezc3d_params(c)
-            header_rate = float(c["header"]["points"]["frame_rate"])
-            header_first = float(c["header"]["points"]["first_frame"]) + 1  # ezc3d counts from 0
+            xyz, residual, groups, header_rate, header_first = _read_with_ezc3d(p)
+        except _EzC3DFailed as exc:
+            error = str(exc)
     if xyz is None or residual is None:
         try:
             xyz, residual = _read_points_builtin(raw, scan)
@@ -376,16 +433,8 @@ def read_c3d(path: str | Path, *, assume_units: str | None = None) -> Recording:
     positions = _mask_gaps(xyz, residual)
     for w in warnings:
         log.warning("%s: %s", p, w)
-    n = positions.shape[0]
-    return Recording(
-        labels=labels,
-        positions=positions,
-        rate=float(rate),
-        units=units,
-        frame_numbers=np.arange(first, first + n, dtype=np.int64),
-        name=p.stem,
-        warnings=tuple(warnings),
-    )
+    frames = np.arange(first, first + positions.shape[0], dtype=np.int64)
+    return Recording(labels, positions, float(rate), units, frames, name=p.stem, warnings=tuple(warnings))
 
 
 def write_c3d(rec: Recording, path: str | Path) -> None:
