@@ -473,7 +473,7 @@ def test_c3d_random_damage_gives_a_recording_or_a_recording_error(tmp_path: Path
     rng = np.random.default_rng(20261213)
     p = tmp_path / "fuzz.c3d"
     outcomes = {"read": 0, "error": 0}
-    for _ in range(25):
+    for _ in range(10):  # each read starts an ezc3d child process; the long fuzz runs were done by hand
         raw = bytearray(base)
         for i in rng.integers(0, 1100, size=rng.integers(1, 4)):
             raw[int(i)] = int(rng.integers(0, 256))
