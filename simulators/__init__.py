@@ -3,8 +3,9 @@
 Each protocol module exposes a class ``<Name>Simulator(recording, *, host=..., port=..., options=ReplayOptions(),
 subject=None)`` (the serial one takes ``device=`` instead of host and port) with ``start()`` (serve in background
 threads; returns the bound port, or the device path), ``stop()`` and ``serve_forever()``. Network simulators
-default to a port the OS picks and report it; pass the protocol's standard port to look like the real server. They share the
-pacing and fault injection of :mod:`visemespace.simulators.replay`, and their wire codec with the driver.
+default to a port the OS picks and report it; pass the protocol's standard port to look like the real server.
+They share the pacing and fault injection of :mod:`visemespace.simulators.replay`, and their wire codec with
+the driver.
 """
 
 from __future__ import annotations
