@@ -45,6 +45,7 @@ from ..drivers.natnet_codec import (
     parse_version,
 )
 from ..drivers.recordings import Recording
+from .base import Simulator, Worker
 from .replay import Disconnect, Replay, ReplayOptions
 
 log = logging.getLogger(__name__)
@@ -62,7 +63,7 @@ class _Client:
     last_seen: float
 
 
-class NatNetSimulator:
+class NatNetSimulator(Simulator):
     """Serve ``recording`` over unicast NatNet; ``start()`` returns the command port.
 
     Args:
@@ -73,7 +74,11 @@ class NatNetSimulator:
         version: protocol version for clients that do not ask for one (3.0, 3.1, 4.0 or 4.1).
         data_port: port of the data socket (0: the OS picks).
         client_timeout: seconds of silence after which a client is forgotten.
+
+    Lifecycle, ``finished`` and thread safety: :class:`~.base.Simulator`.
     """
+
+    protocol = "natnet"
 
     def __init__(
         self,
@@ -87,6 +92,7 @@ class NatNetSimulator:
         data_port: int = 0,
         client_timeout: float = 10.0,
     ) -> None:
+        super().__init__()
         self.recording = recording.converted("m")
         self.labels = self.recording.labels
         self.rate = float(self.recording.rate)
@@ -100,12 +106,8 @@ class NatNetSimulator:
         self._lock = threading.Lock()
         self._clients: dict[tuple[str, int], _Client] = {}
         self._latest: tuple[int, float, np.ndarray] | None = None
-        self._stop = threading.Event()
         self._cmd: socket.socket | None = None
         self._data: socket.socket | None = None
-        self._threads: list[threading.Thread] = []
-        #: set when the recording played to its end
-        self.finished = threading.Event()
         self.port = 0
         self.data_port = 0
         self.frames_sent = 0
@@ -113,7 +115,7 @@ class NatNetSimulator:
         self.keepalives = 0
 
     # -- lifecycle ----------------------------------------------------------------------------------------
-    def start(self) -> int:
+    def _open(self) -> int:
         cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -127,42 +129,18 @@ class NatNetSimulator:
         self._cmd, self._data = cmd, data
         self.port = int(cmd.getsockname()[1])
         self.data_port = int(data.getsockname()[1])
-        for target, name in ((self._command_loop, "cmd"), (self._play_loop, "play")):
-            thread = threading.Thread(target=target, name=f"natnet-sim-{name}-{self.port}", daemon=True)
-            thread.start()
-            self._threads.append(thread)
         log.info("natnet simulator: %d markers of %r at %g Hz, commands on %s:%d, data from port %d",
                  len(self.labels), self.subject, self.rate, self.host, self.port, self.data_port)
         return self.port
 
-    def stop(self) -> None:
-        self._stop.set()
-        for thread in self._threads:
-            if thread is not threading.current_thread():
-                thread.join(timeout=5)
-        self._threads.clear()
+    def _workers(self) -> list[Worker]:
+        return [(self._command_loop, f"cmd-{self.port}"), (self._play_loop, f"play-{self.port}")]
+
+    def _release(self) -> None:  # the command loop polls the stop event every POLL seconds
         for sock in (self._cmd, self._data):
             if sock is not None:
                 sock.close()
         self._cmd = self._data = None
-
-    def serve_forever(self) -> None:
-        """Serve until ``stop()`` is called from another thread or Ctrl-C."""
-        if self._cmd is None:
-            self.start()
-        try:
-            self._stop.wait()
-        except KeyboardInterrupt:
-            pass
-        finally:
-            self.stop()
-
-    def __enter__(self) -> NatNetSimulator:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     @property
     def clients(self) -> int:
@@ -193,8 +171,7 @@ class NatNetSimulator:
                 log.info("natnet simulator: disconnect fault, forgetting %d client(s)", n)
                 continue
             self._publish(int(item.seq), float(item.t_source), item.positions)
-        if not self._stop.is_set():
-            self.finished.set()
+        self._recording_ended()
 
     def _publish(self, seq: int, t: float, positions: np.ndarray) -> None:
         now = time.monotonic()

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import logging
 import socket
-import threading
 import time
 
 import numpy as np
 
 from ..drivers.osc_codec import OSCFrameEncoder
 from ..drivers.recordings import UNIT_SCALE, Recording
+from .base import Simulator, Worker
 from .replay import Disconnect, Replay, ReplayOptions
 
 log = logging.getLogger(__name__)
@@ -24,7 +24,7 @@ log = logging.getLogger(__name__)
 DEFAULT_PORT = 22225
 
 
-class OSCSimulator:
+class OSCSimulator(Simulator):
     """Serve ``recording`` as QTM OSC bundles to ``host:port``.
 
     Args:
@@ -33,9 +33,9 @@ class OSCSimulator:
         options: replay pacing and faults.
         subject: OSC frames have no subjects; any value other than None is an error.
 
-    ``start()`` sends from a background thread and returns the destination port; ``serve_forever()`` sends
-    from the calling thread until the end of the recording or ``stop()``. Thread safety: ``stop()`` may be
-    called from any thread.
+    ``start()`` sends from a background thread and returns the destination port; ``serve_forever()`` blocks
+    until the end of the recording, ``stop()`` or Ctrl-C. Lifecycle, ``finished`` and thread safety:
+    :class:`~.base.Simulator`.
     """
 
     protocol = "osc"
@@ -51,6 +51,7 @@ class OSCSimulator:
     ) -> None:
         if subject is not None:
             raise ValueError("the osc protocol has no subjects (drop --subject)")
+        super().__init__()
         self.recording = recording
         self.host = host
         self.port = int(port)
@@ -61,38 +62,19 @@ class OSCSimulator:
         self.sent = 0
         self.suppressed = 0
         self.send_errors = 0
-        self._stop = threading.Event()
-        self._finished = threading.Event()
-        self._thread: threading.Thread | None = None
 
     @property
     def where(self) -> str:
         """Where the frames go, for the CLI."""
         return f"osc://{self.host}:{self.port} (UDP, QTM OSC frame bundles)"
 
-    @property
-    def finished(self) -> bool:
-        """True once the recording has been sent to its end (or ``stop()`` was called)."""
-        return self._finished.is_set()
-
-    def start(self) -> int:
-        if self._thread is not None:
-            raise RuntimeError("simulator already started")
-        self._thread = threading.Thread(target=self.serve_forever, name="osc-simulator", daemon=True)
-        self._thread.start()
+    def _open(self) -> int:
         return self.port
 
-    def wait(self, timeout: float | None = None) -> bool:
-        """Wait until the recording ended; True if it did."""
-        return self._finished.wait(timeout)
+    def _workers(self) -> list[Worker]:
+        return [(self._send_loop, "send")]
 
-    def stop(self) -> None:
-        self._stop.set()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=5)
-
-    def serve_forever(self) -> None:
+    def _send_loop(self) -> None:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         dest = (self.host, self.port)
         silent_until = 0.0
@@ -115,4 +97,4 @@ class OSCSimulator:
                     log.debug("osc simulator: send failed (%s)", exc)
         finally:
             sock.close()
-            self._finished.set()
+        self._recording_ended()

@@ -41,6 +41,7 @@ from ..drivers.qtm_codec import (
     version_key,
 )
 from ..drivers.recordings import Recording
+from .base import Simulator, Worker
 from .qtm_session import ClientSession
 from .replay import Disconnect, Replay, ReplayOptions
 
@@ -62,7 +63,7 @@ PARAMETER_NAMES = frozenset(
 )
 
 
-class QTMSimulator:
+class QTMSimulator(Simulator):
     """Serve ``recording`` over QTM RT; ``start()`` returns the bound port (``port=0``: the OS picks).
 
     Args:
@@ -71,7 +72,13 @@ class QTMSimulator:
         subject: QTM has no subjects; must be None.
         max_version: newest protocol version accepted (older clients' versions down to 1.8 are accepted).
         autostart: start the measurement with the server (else wait for ``Start`` / ``New``).
+
+    Lifecycle and thread safety: :class:`~.base.Simulator`. ``finished`` is set when a measurement played the
+    recording to its end by itself (not by a client's ``Stop``) and cleared when a measurement starts;
+    ``measuring`` says whether one runs.
     """
+
+    protocol = "qtm"
 
     def __init__(
         self,
@@ -90,6 +97,7 @@ class QTMSimulator:
             max_version = parse_version(max_version)
         except ValueError as exc:
             raise ValueError(f"max_version: {exc}") from None
+        super().__init__()
         self.recording = recording.converted("mm")
         self.labels = self.recording.labels
         self.rate = float(self.recording.rate)
@@ -105,38 +113,36 @@ class QTMSimulator:
         self._clients: list[ClientSession] = []
         self._latest: tuple[int, float, np.ndarray] | None = None
         self._has_frame = threading.Event()  # set once the running measurement published a frame
-        #: set when the recording played to its end by itself (not by a client's Stop); cleared by a start
-        self.finished = threading.Event()
         self._measuring = False
         self._state = Event.CONNECTED
         self._run_stop = threading.Event()
         self._wake = threading.Event()
-        self._stop = threading.Event()
         self._listener: socket.socket | None = None
-        self._threads: list[threading.Thread] = []
         self.port = 0
         self.frames_sent = 0
 
     # -- lifecycle ----------------------------------------------------------------------------------------
-    def start(self) -> int:
+    def _open(self) -> int:
         listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        listener.bind((self.host, self._want_port))
-        listener.listen(MAX_CLIENTS)
+        try:
+            listener.bind((self.host, self._want_port))
+            listener.listen(MAX_CLIENTS)
+        except OSError:
+            listener.close()
+            raise
         self._listener = listener
         self.port = int(listener.getsockname()[1])
-        for target, name in ((self._accept_loop, "accept"), (self._play_loop, "play")):
-            thread = threading.Thread(target=target, name=f"qtm-sim-{name}-{self.port}", daemon=True)
-            thread.start()
-            self._threads.append(thread)
-        if self._autostart:
+        if self._autostart:  # the play loop picks it up once it runs
             self.start_measurement(Event.RT_FROM_FILE_STARTED)
         log.info("qtm simulator: serving %d markers at %g Hz on %s:%d", len(self.labels), self.rate,
                  self.host, self.port)
         return self.port
 
-    def stop(self) -> None:
-        self._stop.set()
+    def _workers(self) -> list[Worker]:
+        return [(self._accept_loop, f"accept-{self.port}"), (self._play_loop, f"play-{self.port}")]
+
+    def _interrupt(self) -> list[threading.Thread]:
         self._run_stop.set()
         self._wake.set()
         listener, self._listener = self._listener, None
@@ -148,28 +154,11 @@ class QTMSimulator:
             clients = list(self._clients)
         for client in clients:
             client.close()
-        for thread in self._threads + [c.thread for c in clients if c.thread is not None]:
-            if thread is not threading.current_thread():
-                thread.join(timeout=5)
-        self._threads.clear()
+        return [c.thread for c in clients if c.thread is not None]
 
-    def serve_forever(self) -> None:
-        """Serve until ``stop()`` is called from another thread or Ctrl-C."""
-        if self._listener is None:
-            self.start()
-        try:
-            self._stop.wait()
-        except KeyboardInterrupt:
-            pass
-        finally:
-            self.stop()
-
-    def __enter__(self) -> QTMSimulator:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
+    @property
+    def where(self) -> str:
+        return f"qtm://{self.host}:{self.port}"
 
     @property
     def clients(self) -> int:
@@ -231,7 +220,7 @@ class QTMSimulator:
                 self._publish(int(item.seq), float(item.t_source), item.positions)
             if not run_stop.is_set():  # the recording ended by itself
                 self.stop_measurement(Event.RT_FROM_FILE_STOPPED)
-                self.finished.set()
+                self._recording_ended()
 
     def _publish(self, seq: int, t_source: float, positions: np.ndarray) -> None:
         with self._lock:

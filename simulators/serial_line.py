@@ -17,7 +17,6 @@ import contextlib
 import errno
 import logging
 import os
-import threading
 import time
 import tty
 from typing import Any
@@ -30,12 +29,13 @@ from ..drivers.serial_codec import (
     encode_frame,
     encode_labels,
 )
+from .base import Simulator, Worker
 from .replay import Disconnect, Replay, ReplayOptions
 
 log = logging.getLogger(__name__)
 
 
-class SerialSimulator:
+class SerialSimulator(Simulator):
     """Serve ``recording`` over a serial line or a pty.
 
     Args:
@@ -48,7 +48,9 @@ class SerialSimulator:
         host, port, subject: accepted for a uniform simulator signature; a serial line has none of them,
             so any value other than None is an error.
 
-    Thread safety: ``stop()`` may be called from any thread.
+    ``start()`` opens the device (or uses the pty made at construction), sends from a background thread and
+    returns the device path; ``serve_forever()`` blocks until the end of the recording, ``stop()`` or Ctrl-C.
+    Lifecycle, ``finished`` and thread safety: :class:`~.base.Simulator`.
     """
 
     protocol = "serial"
@@ -69,6 +71,7 @@ class SerialSimulator:
         for name, value in (("host", host), ("port", port), ("subject", subject)):
             if value is not None:
                 raise ValueError(f"the serial protocol has no {name} (use --device, or nothing for a pty)")
+        super().__init__()
         self.recording = recording
         self.options = options if options is not None else ReplayOptions()
         self.replay = Replay(recording, self.options)
@@ -90,9 +93,6 @@ class SerialSimulator:
         if device is None:
             self._open_pty()
         self._reader = SerialReader(joined_midway=False)
-        self._stop = threading.Event()
-        self._finished = threading.Event()
-        self._thread: threading.Thread | None = None
 
     def _open_pty(self) -> None:
         master, slave = os.openpty()
@@ -105,29 +105,17 @@ class SerialSimulator:
     def where(self) -> str:
         return f"serial:{self.device} (visemespace serial protocol, COBS + CRC-32)"
 
-    @property
-    def finished(self) -> bool:
-        return self._finished.is_set()
+    def _open(self) -> str:
+        if self._master is None and self._url is not None:
+            import serial
 
-    def start(self) -> int:
-        """Send from a background thread; returns 0 (a serial line has no port; see ``device``)."""
-        if self._thread is not None:
-            raise RuntimeError("simulator already started")
-        self._thread = threading.Thread(target=self.serve_forever, name="serial-simulator", daemon=True)
-        self._thread.start()
-        return 0
+            self._serial = serial.serial_for_url(self._url, baudrate=self._baud, timeout=0)
+        return self.device
 
-    def wait(self, timeout: float | None = None) -> bool:
-        return self._finished.wait(timeout)
+    def _workers(self) -> list[Worker]:
+        return [(self._send_loop, "send")]
 
-    def stop(self) -> None:
-        self._stop.set()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=5)
-        self._close()
-
-    def _close(self) -> None:
+    def _release(self) -> None:
         for fd in (self._master, self._slave):
             if fd is not None:
                 with contextlib.suppress(OSError):
@@ -177,31 +165,23 @@ class SerialSimulator:
                     self.requests += 1
                     self._write(self._labels_msg)
 
-    def serve_forever(self) -> None:
-        if self._master is None and self._serial is None:
-            if self._url is None:
-                raise RuntimeError("simulator was stopped")
-            import serial
-
-            self._serial = serial.serial_for_url(self._url, baudrate=self._baud, timeout=0)
+    def _send_loop(self) -> None:
         silent_until = 0.0
-        try:
-            self._write(DELIMITER + self._labels_msg)
-            count = 0
-            for item in self.replay.frames(self._stop):
-                self._poll_requests()
-                if isinstance(item, Disconnect):
-                    silent_until = time.monotonic() + item.pause
-                    continue
-                if silent_until and time.monotonic() < silent_until:
-                    self.suppressed += 1
-                    continue
-                count += 1
-                if count % self.label_every == 0:
-                    self._write(self._labels_msg)
-                pos = item.positions if self.scale == 1.0 else item.positions * self.scale
-                t_us = max(0, round(item.t_source * 1e6))
-                if self._write(encode_frame(item.seq, t_us, pos, self.label_set)):
-                    self.sent += 1
-        finally:
-            self._finished.set()
+        self._write(DELIMITER + self._labels_msg)
+        count = 0
+        for item in self.replay.frames(self._stop):
+            self._poll_requests()
+            if isinstance(item, Disconnect):
+                silent_until = time.monotonic() + item.pause
+                continue
+            if silent_until and time.monotonic() < silent_until:
+                self.suppressed += 1
+                continue
+            count += 1
+            if count % self.label_every == 0:
+                self._write(self._labels_msg)
+            pos = item.positions if self.scale == 1.0 else item.positions * self.scale
+            t_us = max(0, round(item.t_source * 1e6))
+            if self._write(encode_frame(item.seq, t_us, pos, self.label_set)):
+                self.sent += 1
+        self._recording_ended()

@@ -42,6 +42,7 @@ import numpy as np
 
 from ..drivers import vicon_codec as vc
 from ..drivers.recordings import Recording
+from .base import Simulator, Worker
 from .replay import Disconnect, Replay, ReplayOptions
 from .vicon_encode import MARKER_RADIUS_MM, FrameEncoder, timecode_for
 
@@ -106,7 +107,7 @@ class _Client:
             self.sock.shutdown(socket.SHUT_RDWR)
 
 
-class ViconSimulator:
+class ViconSimulator(Simulator):
     """Serve ``recording`` over CGStream; see the module docstring.
 
     Args:
@@ -119,7 +120,11 @@ class ViconSimulator:
         axis_up: ``"z"`` or ``"y"`` to send ApplicationInfo, None to leave it out (the client assumes Z-up).
         object_quality: also send ObjectQuality each frame (Contents declares the other statics unchanged).
         statics_every: seconds between re-sends of the statics to a client.
+
+    Lifecycle, ``finished`` and thread safety: :class:`~.base.Simulator`.
     """
+
+    protocol = "vicon"
 
     def __init__(
         self,
@@ -136,6 +141,7 @@ class ViconSimulator:
     ) -> None:
         if axis_up not in (None, "y", "z"):
             raise ValueError(f"axis_up must be 'y', 'z' or None, got {axis_up!r}")
+        super().__init__()
         self.recording = recording.converted("mm")
         self.host = host
         self.port = port
@@ -166,14 +172,11 @@ class ViconSimulator:
                          for k in range(1, len(groups) + 1)]  # fmt: skip
         self._encoder = FrameEncoder(self._sid, self._mid, self.rate, statics,
                                      self._quality if object_quality else [])  # fmt: skip
-        self._stop = threading.Event()
-        self.finished = threading.Event()
         self._cond = threading.Condition()
         self._frame: _Frame | None = None
         ring = max(RING, int(self.rate * RING_SECONDS))
         self._ring: deque[_Frame] = deque(maxlen=ring)  # recent frames, for lossless ServerPush
         self._clients: list[_Client] = []
-        self._threads: list[threading.Thread] = []
         self._listener: socket.socket | None = None
         # counters
         self.clients_served = 0
@@ -195,11 +198,12 @@ class ViconSimulator:
         with self._cond:
             return sum(1 for c in self._clients if c.alive)
 
+    @property
+    def where(self) -> str:
+        return f"vicon://{self.host}:{self.port}"
+
     # -- lifecycle ---------------------------------------------------------------------------------------
-    def start(self) -> int:
-        """Bind, listen and serve in background threads; return the bound port."""
-        if self._listener is not None:
-            return self.port
+    def _open(self) -> int:
         listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
@@ -211,47 +215,30 @@ class ViconSimulator:
         listener.settimeout(0.1)
         self._listener = listener
         self.port = int(listener.getsockname()[1])
-        for target, name in ((self._accept_loop, "accept"), (self._replay_loop, "replay")):
-            t = threading.Thread(target=target, name=f"vicon-sim-{name}", daemon=True)
-            t.start()
-            self._threads.append(t)
         log.info("vicon simulator on %s:%d: subjects %s, %g Hz", self.host, self.port,
                  ", ".join(self.subjects), self.rate)  # fmt: skip
         return self.port
 
-    def stop(self) -> None:
-        """Stop serving: close the listener and every connection, join the threads."""
-        self._stop.set()
+    def _workers(self) -> list[Worker]:
+        return [(self._accept_loop, "accept"), (self._replay_loop, "replay")]
+
+    def _interrupt(self) -> list[threading.Thread]:
         with self._cond:
             clients = list(self._clients)
             self._cond.notify_all()
         for c in clients:
             c.shutdown()
-        for t in self._threads + [t for c in clients for t in c.threads]:
-            if t is not threading.current_thread():
-                t.join(timeout=5.0)
+        return [t for c in clients for t in c.threads]
+
+    def _release(self) -> None:
+        with self._cond:
+            clients = list(self._clients)
         for c in clients:
             with contextlib.suppress(OSError):
                 c.sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
             c.sock.close()
         if self._listener is not None:
             self._listener.close()
-
-    def serve_forever(self) -> None:
-        """``start`` and block until ``stop`` (from another thread) or Ctrl-C."""
-        self.start()
-        try:
-            while not self._stop.wait(0.5):
-                pass
-        finally:
-            self.stop()
-
-    def __enter__(self) -> ViconSimulator:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # -- frames ------------------------------------------------------------------------------------------
     def _items(self) -> Iterator[Any]:
@@ -261,27 +248,25 @@ class ViconSimulator:
 
     def _replay_loop(self) -> None:
         index = 0
-        try:
-            for item in self._items():
-                if self._stop.is_set():
-                    break
-                if isinstance(item, Disconnect):
-                    self._drop_clients()
-                    continue
-                if isinstance(item, tuple):
-                    seq, _t, positions = item
-                else:
-                    seq, positions = item.seq, item.positions
-                dynamic = self._encoder.dynamic(int(seq), np.asarray(positions, np.float64))
-                frame = _Frame(index, int(seq), dynamic)
-                index += 1
-                with self._cond:
-                    self._frame = frame
-                    self._ring.append(frame)
-                    self.frames_published += 1
-                    self._cond.notify_all()
-        finally:
-            self.finished.set()
+        for item in self._items():
+            if self._stop.is_set():
+                break
+            if isinstance(item, Disconnect):
+                self._drop_clients()
+                continue
+            if isinstance(item, tuple):
+                seq, _t, positions = item
+            else:
+                seq, positions = item.seq, item.positions
+            dynamic = self._encoder.dynamic(int(seq), np.asarray(positions, np.float64))
+            frame = _Frame(index, int(seq), dynamic)
+            index += 1
+            with self._cond:
+                self._frame = frame
+                self._ring.append(frame)
+                self.frames_published += 1
+                self._cond.notify_all()
+        self._recording_ended()
 
     def encode(self, seq: int, positions: np.ndarray, with_statics: bool) -> bytes:
         """The frame packet this server sends for ``positions`` ((n, 3) mm) as frame ``seq``."""

@@ -319,7 +319,7 @@ def test_simulator_outage_and_subject(driver):
     sim = OSCSimulator(rec, port=driver.address[1],
                        options=ReplayOptions(realtime=False, faults=Faults(disconnect_every=0.1)))
     sim.serve_forever()
-    assert sim.finished and sim.sent + sim.suppressed == 30 and sim.suppressed >= 20
+    assert sim.finished.is_set() and sim.sent + sim.suppressed == 30 and sim.suppressed >= 20
 
 
 def test_close_from_another_thread_ends_a_blocked_read(driver):

@@ -337,7 +337,7 @@ def test_simulator_rejects_network_options_and_outage():
         sim.serve_forever()
     finally:
         sim.stop()
-    assert sim.finished and sim.sent + sim.suppressed + sim.overruns == 30 and sim.suppressed >= 20
+    assert sim.finished.is_set() and sim.sent + sim.suppressed + sim.overruns == 30 and sim.suppressed >= 20
 
 
 def test_a_vanished_line_is_retried_without_raising(pty_pair):
