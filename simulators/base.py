@@ -36,8 +36,11 @@ class Simulator:
 
     Thread safety: ``start()`` and ``serve_forever()`` belong to the thread that owns the simulator;
     ``stop()``, ``wait()``, ``finished``, ``error`` and ``where`` may be used from any thread, including a
-    worker thread (a thread never joins itself). Subclass loops must return soon after ``self._stop`` is
-    set, or after ``_interrupt()`` closed what they block on.
+    worker thread (a thread never joins itself). A ``stop()`` that races a ``start()`` in another thread
+    waits for it to finish, then stops what it started; a ``start()`` after that raises. Subclass loops
+    must return soon after ``self._stop`` is set, or after ``_interrupt()`` closed what they block on.
+    The subclasses' counters (``sent``, ``frames_sent`` ...) are plain ints updated by their worker
+    threads; reading one from another thread gives a recent value.
 
     Subclasses implement ``_open()`` (returns what ``start()`` returns), ``_workers()`` and ``where``; they
     may override ``_interrupt()`` (wake threads blocked in I/O; return extra threads to join, such as
@@ -57,6 +60,7 @@ class Simulator:
         self._address: int | str | None = None
         self._live = 0  # worker loops still running
         self._live_lock = threading.Lock()
+        self._lifecycle = threading.Lock()  # a stop() from another thread waits for a start() under way
 
     # -- for subclasses -----------------------------------------------------------------------------------
     def _open(self) -> int | str:
@@ -84,20 +88,21 @@ class Simulator:
     # -- lifecycle ----------------------------------------------------------------------------------------
     def start(self) -> int | str:
         """Open and serve in background threads; the port (or device path). See the module docstring."""
-        if self._stop.is_set():
-            raise RuntimeError(f"this {self.protocol} simulator was stopped; create a new one")
-        if self._address is not None:
-            return self._address
-        address = self._open()
-        self._address = address
-        workers = self._workers()
-        self._live = len(workers)
-        for loop, name in workers:
-            thread = threading.Thread(target=self._run, args=(loop,), name=f"{self.protocol}-sim-{name}",
-                                      daemon=True)
-            self._threads.append(thread)
-            thread.start()
-        return address
+        with self._lifecycle:
+            if self._stop.is_set():
+                raise RuntimeError(f"this {self.protocol} simulator was stopped; create a new one")
+            if self._address is not None:
+                return self._address
+            address = self._open()
+            self._address = address
+            workers = self._workers()
+            self._live = len(workers)
+            for loop, name in workers:
+                thread = threading.Thread(target=self._run, args=(loop,), name=f"{self.protocol}-sim-{name}",
+                                          daemon=True)
+                self._threads.append(thread)
+                thread.start()
+            return address
 
     def _run(self, loop: Callable[[], None]) -> None:
         try:
@@ -120,7 +125,8 @@ class Simulator:
 
     def stop(self) -> None:
         """Stop serving: end the loops, close every socket or device, join the threads."""
-        self._stop.set()
+        with self._lifecycle:
+            self._stop.set()
         extra = list(self._interrupt())
         current = threading.current_thread()
         for thread in self._threads + extra:

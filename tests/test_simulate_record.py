@@ -120,14 +120,23 @@ def test_file_record_is_exact(source, tmp_path):
     check_recorded(out, rec, exact=True, n=rec.n_frames)
 
 
-def test_simulate_ends_with_the_recording(source):
+@pytest.mark.parametrize("protocol", ["osc", "serial", "vicon", "qtm", "natnet"])
+def test_simulate_ends_with_the_recording(source, protocol):
     _, path = source
-    port = free_port(socket.SOCK_DGRAM)
-    sim = Simulate("osc", str(path), "--port", str(port), "--speed", "20")
+    port = ["--port", str(free_port(socket.SOCK_DGRAM))] if protocol == "osc" else []
+    sim = Simulate(protocol, str(path), *port, "--speed", "20")
     try:
         assert sim.proc.wait(timeout=30) == 0
+        assert "end of recording" in sim.stderr()
     finally:
         sim.stop()
+
+
+def test_simulate_reports_a_device_it_cannot_open(source, tmp_path, capsys):
+    _, path = source
+    missing = tmp_path / "no-such-tty"
+    assert main(["simulate", "serial", str(path), "--device", str(missing)]) == 2
+    assert "no-such-tty" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

@@ -1,8 +1,9 @@
-"""``visemespace simulate``: serve a recording live over a capture protocol (vicon, qtm, osc, serial).
+"""``visemespace simulate``: serve a recording live over a capture protocol (vicon, qtm, natnet, osc, serial).
 
 The recording is paced by the replay engine (``simulators/replay.py``: speed, loop, fault injection; see
-docs/replay.md). The command prints where it serves, then runs until the end of the recording (without
-``--loop``), Ctrl-C or SIGTERM.
+docs/replay.md). The command prints where it serves (``Simulator.where``), then runs until the end of the
+recording (``Simulator.wait``; never with ``--loop``), Ctrl-C or SIGTERM. A simulator loop that fails ends
+the command with its error.
 """
 
 from __future__ import annotations
@@ -13,14 +14,17 @@ import signal
 import sys
 import threading
 from collections.abc import Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ...drivers.recordings import UNIT_SCALE, load_recording
 from ..errors import UsageError
 
+if TYPE_CHECKING:
+    from ...simulators.base import Simulator
+
 HELP = "serve a recording live over vicon, qtm, natnet, osc or serial (with pacing and fault injection)"
 
-_POLL = 0.2  # s between checks for the end of the recording
+_POLL = 0.2  # s between checks for SIGTERM and a failed simulator, while waiting for the end of the recording
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,9 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"one of {', '.join(sorted(PROTOCOLS))}")
     parser.add_argument("recording", metavar="RECORDING", help=".c3d, .csv, .trc or .vsj take")
     parser.add_argument("--host", default=None,
-                        help="vicon/qtm: address to listen on; osc: destination host (default 127.0.0.1)")
+                        help="vicon/qtm/natnet: address to listen on; osc: destination host (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=None,
-                        help="vicon/qtm: port to listen on (default: the simulator's); osc: destination port")
+                        help="vicon/qtm/natnet: port to listen on (default: the simulator's); osc: destination port")
     parser.add_argument("--subject", default=None, help="vicon: subject name for plain marker labels")
     parser.add_argument("--device", default=None, metavar="PATH",
                         help="serial: device path or pyserial URL to write to (default: a new pty)")
@@ -76,27 +80,6 @@ def stop_on_sigterm(stop: threading.Event) -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _ended(sim: Any) -> bool:
-    """Has the simulator sent its whole recording? (Simulators signal it as ``finished`` or ``measuring``.)"""
-    finished = getattr(sim, "finished", None)
-    if isinstance(finished, threading.Event):
-        return finished.is_set()
-    if isinstance(finished, bool):
-        return finished
-    measuring = getattr(sim, "measuring", None)
-    if isinstance(measuring, bool):
-        return not measuring
-    return False
-
-
-def _where(sim: Any, protocol: str, port: int) -> str:
-    where = getattr(sim, "where", None)
-    if isinstance(where, str):
-        return where
-    host = getattr(sim, "host", "127.0.0.1")
-    return f"{protocol}://{host}:{port}"
-
-
 def run(args: argparse.Namespace) -> int:
     from ...simulators import simulator_class
     from ...simulators.replay import replay_options_from_args
@@ -104,19 +87,20 @@ def run(args: argparse.Namespace) -> int:
     options = replay_options_from_args(args)
     kwargs = simulator_kwargs(args)
     rec = load_recording(args.recording, assume_units=args.assume_units)
-    cls = simulator_class(args.protocol)
-    sim = cls(rec, options=options, **kwargs)
+    sim: Simulator = simulator_class(args.protocol)(rec, options=options, **kwargs)
     stop = threading.Event()
     try:
-        port = sim.start()
+        sim.start()
         print(f"serving {rec.name or args.recording}: {rec.n_markers} markers, {rec.n_frames} frames at "
               f"{rec.rate:g} Hz ({rec.duration:.1f} s{', looped' if options.loop else ''}) on "
-              f"{_where(sim, args.protocol, port)}; Ctrl-C to stop", flush=True)
+              f"{sim.where}; Ctrl-C to stop", flush=True)
         with stop_on_sigterm(stop):
-            while not stop.wait(_POLL):
-                if _ended(sim):
+            while not stop.is_set():
+                if sim.wait(_POLL):
                     print("end of recording", file=sys.stderr)
                     break
+                if sim.error is not None:
+                    raise sim.error
     except KeyboardInterrupt:
         print("stopped", file=sys.stderr)
     finally:
