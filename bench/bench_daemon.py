@@ -24,6 +24,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import msgpack
@@ -60,7 +61,10 @@ def serve(mode: str, url: str, endpoint: str, model_path: str) -> None:
 
         cfg = Config.default(source=SourceConfig(url=url), model=ModelConfig(path=Path(model_path)),
                              zmq=ZmqConfig(endpoint=endpoint, hwm=100000), control=ControlConfig(enabled=False))
-        svc = Service(cfg).start()
+        if "BENCH_SWITCH_INTERVAL" in os.environ:  # for experiments: [pipeline] switch_interval
+            cfg = replace(cfg, pipeline=replace(cfg.pipeline,
+                                                switch_interval=float(os.environ["BENCH_SWITCH_INTERVAL"])))
+        svc = Service(cfg, freeze_gc=True).start()  # as `visemespace run`
         print("ready", flush=True)
         while not stop["flag"] and not svc.wait(0.1):
             pass
@@ -227,7 +231,7 @@ def main() -> None:
 
     reps = 3
     print(f"  latency, OSC source -> ZMQ subscriber (ms), median of {reps} alternating runs:")
-    for rate, seconds in ((120.0, 4.0), (1000.0, 3.0)):
+    for rate, seconds in ((120.0, 3.0), (1000.0, 3.0)):
         runs: dict[str, list[list[float]]] = {"relay": [], "daemon": []}
         got = sent = 0
         for _ in range(reps):
@@ -239,6 +243,9 @@ def main() -> None:
         med = {m: np.median(np.array(v), axis=0).tolist() for m, v in runs.items()}
         row(f"{rate:g} Hz p50 ({got}/{sent} frames arrived)", med["daemon"][0], "ms", med["relay"][0], "relay")
         row(f"{rate:g} Hz p99", med["daemon"][1], "ms", med["relay"][1], "relay")
+        added = [d[1] - r[1] for d, r in zip(runs["daemon"], runs["relay"], strict=True)]
+        print(f"  {f'{rate:g} Hz p99 added by the daemon (daemon - relay, per run)':<52} "
+              + " ".join(f"{x:.3f}" for x in added) + " ms")
 
     print(f"  CPU per frame at 250 Hz (child user+system), median of {reps}:")
     cpu: dict[str, list[float]] = {"relay": [], "daemon": []}
@@ -251,7 +258,7 @@ def main() -> None:
     print("  highest lossless rate, Vicon ServerPush (simulator replaying the take faster):")
     best = {"relay": 0.0, "daemon": 0.0}
     for mode in ("relay", "daemon"):
-        for speed in (16.0, 33.0, 50.0, 100.0, 200.0, 400.0):
+        for speed in (50.0, 100.0, 133.0, 166.0, 250.0, 333.0):
             ok, delivered = push_run(mode, speed, 2.0, model_path, rec)
             print(f"    {mode:<6} offered {60 * speed:8.0f} Hz: delivered {delivered:8.0f}/s "
                   f"{'lossless' if ok else 'LOSS or behind'}", flush=True)

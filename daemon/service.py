@@ -18,6 +18,7 @@ every socket (linger 0). ``request_stop()`` only sets a flag: safe from a signal
 
 from __future__ import annotations
 
+import gc
 import logging
 import sys
 import threading
@@ -58,6 +59,11 @@ class Service:
         driver: a driver to use instead of opening ``config.source.url`` (the service closes it).
         context: ZeroMQ context (default: a private one, destroyed by :meth:`stop`).
         notifier: sd_notify sender (default: from the environment).
+        freeze_gc: once started, move every object alive then (modules, model, sockets) into the garbage
+            collector's permanent generation (``gc.freeze``), so its occasional full collections scan
+            only what the stream allocates: a full collection of the whole heap stalls the worker for
+            tens of ms (the 1 kHz p99). For a process that is the daemon (``visemespace run``); off by
+            default, since a library user's own objects would never be collected.
 
     Attributes:
         endpoints: the bound endpoints after :meth:`start` (``zmq``, ``control``).
@@ -72,8 +78,10 @@ class Service:
         driver: Driver | None = None,
         context: zmq.Context | None = None,
         notifier: Notifier | None = None,
+        freeze_gc: bool = False,
     ) -> None:
         self.config = config
+        self.freeze_gc = freeze_gc
         self.model = model if model is not None else load_model(config)
         check_model(config, self.model)
         if driver is None:
@@ -130,6 +138,9 @@ class Service:
         except BaseException:
             self.stop()
             raise
+        if self.freeze_gc:
+            gc.collect()
+            gc.freeze()
         self.counters.started = time.time()
         self.notifier.ready(f"publishing on {self.endpoints.get('zmq', 'no zmq')}")
         log.info("running: source %s, model %s", self.config.source.url or self.driver.url.raw,

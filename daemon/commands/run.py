@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from ..service import Service
 
     cfg = build_config(args)
-    service = Service(cfg)
+    service = Service(cfg, freeze_gc=True)  # this process is the daemon
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         service.request_stop()
