@@ -1,9 +1,12 @@
 """Simulators: servers that replay a recording over a real capture protocol.
 
 Each protocol module exposes a class ``<Name>Simulator(recording, *, host=..., port=..., options=ReplayOptions(),
-subject=None)`` (the serial one takes ``device=`` instead of host and port) with ``start()`` (serve in background
-threads; returns the bound port, or the device path), ``stop()`` and ``serve_forever()``. Network simulators
-default to a port the OS picks and report it; pass the protocol's standard port to look like the real server.
+subject=None)`` (the serial one takes ``device=`` instead of host and port). All are
+:class:`~visemespace.simulators.base.Simulator` subclasses with one lifecycle: ``start()`` (serve in background
+threads; returns the bound port, or the device path), ``stop()``, ``serve_forever()``, ``with``, ``where`` (one
+line for the CLI), and ``finished`` (a ``threading.Event`` set when the recording played to its end) with
+``wait(timeout)``. Network simulators default to a port the OS picks and report it; pass the protocol's standard
+port to look like the real server.
 They share the pacing and fault injection of :mod:`visemespace.simulators.replay`, and their wire codec with
 the driver.
 """
