@@ -108,10 +108,12 @@ class Simulator:
         try:
             loop()
         except Exception as exc:
-            if not self._stop.is_set():  # during stop, errors from closed sockets are expected
+            name = threading.current_thread().name
+            if self._stop.is_set():  # during stop, errors from closed sockets are expected
+                log.debug("%s simulator: %s ended while stopping: %s", self.protocol, name, exc)
+            else:
                 self.error = exc
-                log.error("%s simulator: %s failed: %s", self.protocol, threading.current_thread().name,
-                          exc, exc_info=True)
+                log.error("%s simulator: %s failed: %s", self.protocol, name, exc, exc_info=True)
         finally:
             with self._live_lock:
                 self._live -= 1
