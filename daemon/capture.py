@@ -66,13 +66,12 @@ class FrameQueue:
         except queue.Empty:
             return []
         out = [first] if first is not None else []
-        while True:
-            try:
-                item = q.get_nowait()
-            except queue.Empty:
-                return out
+        # one consumer: while qsize() says so, get_nowait() cannot fail (no exception per batch)
+        while q.qsize():
+            item = q.get_nowait()
             if item is not None:
                 out.append(item)
+        return out
 
     def wake(self) -> None:
         """Make a waiting ``get_all`` return now."""
