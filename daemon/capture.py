@@ -143,7 +143,7 @@ def capture_loop(svc: Service, ready: threading.Event, errors: list[BaseExceptio
                 if journal.rate is None and driver.rate:
                     journal.rate = driver.rate
                 try:
-                    journal.append(frame)
+                    journal.append(frame, now)
                 except OSError as exc:
                     journal_failed(svc, journal, exc)
                     journal = None

@@ -75,6 +75,10 @@ def header_block(labels: tuple[str, ...], units: str, rate: float | None, source
     return head + b"\0" * _pad8(len(head))
 
 
+_F8 = np.dtype("<f8")
+_ZEROS = bytes(8)
+
+
 class JournalWriter:
     """Append-only writer for one ``.vsj`` file.
 
@@ -127,10 +131,16 @@ class JournalWriter:
     def closed(self) -> bool:
         return self._fd is None
 
-    def append(self, frame: MarkerFrame) -> None:
-        """Queue one frame for writing; writes to the OS when the oldest queued frame is due."""
+    def append(self, frame: MarkerFrame, now: float | None = None) -> None:
+        """Queue one frame for writing; writes to the OS when the oldest queued frame is due.
+
+        ``now``: the caller's ``time.monotonic()`` reading, if it has one (saves a clock call per frame).
+        The frame goes into the buffer as its bytes, without intermediate copies when its arrays are
+        already little-endian float64 / bool and contiguous (what every driver hands out).
+        """
         buf = self._buf
-        now = time.monotonic()
+        if now is None:
+            now = time.monotonic()
         if not buf:
             self._first_pending = now
         if frame.labels is not self._labels:
@@ -142,11 +152,17 @@ class JournalWriter:
             buf += FRAME_PREFIX.pack(FRAME_TAG, 0, frame.seq, np.nan, frame.t_recv)
         else:
             buf += FRAME_PREFIX.pack(FRAME_TAG, FLAG_T_SOURCE, frame.seq, t_source, frame.t_recv)
-        buf += np.ascontiguousarray(frame.positions, dtype="<f8").tobytes()
-        buf += np.ascontiguousarray(frame.valid, dtype=np.uint8).tobytes()
+        pos = frame.positions
+        if pos.dtype != _F8 or not pos.flags.c_contiguous:
+            pos = np.ascontiguousarray(pos, dtype=_F8)
+        buf += pos.data
+        valid = frame.valid
+        if valid.dtype != np.bool_ or not valid.flags.c_contiguous:
+            valid = np.ascontiguousarray(valid, dtype=np.bool_)
+        buf += valid.view(np.uint8).data  # a bool is one byte, 0 or 1
         pad = _pad8(FRAME_PREFIX.size + 25 * len(frame.labels))
         if pad:
-            buf += b"\0" * pad
+            buf += _ZEROS[:pad]
         self.frames += 1
         if now - self._first_pending >= self.flush_interval:
             self.flush()
