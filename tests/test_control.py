@@ -43,7 +43,7 @@ def service(tmp_path: Path) -> Iterator[tuple[Service, ListDriver]]:
 
 
 def _raw(endpoint: str, payload: bytes, timeout_ms: int = 10000) -> bytes:
-    ctx = zmq.Context.instance()
+    ctx: zmq.Context = zmq.Context.instance()
     s = ctx.socket(zmq.REQ)
     s.setsockopt(zmq.LINGER, 0)
     try:

@@ -245,7 +245,7 @@ def test_run_startup_errors_are_one_line(mm, tmp_path: Path) -> None:
     from visemespace.drivers.recordings import save_recording
 
     save_recording(animface_recording(30).converted("mm"), take)
-    ctx = zmq.Context.instance()
+    ctx: zmq.Context = zmq.Context.instance()
     taken = ctx.socket(zmq.PUB)
     taken.setsockopt(zmq.LINGER, 0)
     port = taken.bind_to_random_port("tcp://127.0.0.1")
@@ -279,7 +279,7 @@ def test_a_failing_journal_stops_recording_not_streaming(tmp_path: Path) -> None
         def disk_full() -> None:
             raise OSError(28, "No space left on device")
 
-        svc.journal.flush = disk_full  # type: ignore[method-assign]
+        svc.journal.flush = disk_full  # type: ignore[method-assign, unused-ignore]
         driver.go.set()
         wait_until(lambda: svc.counters.frames_out == rec.n_frames, timeout=30)
         st = svc.status()

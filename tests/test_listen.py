@@ -100,7 +100,7 @@ def test_subscriber_counts_missed_frames() -> None:
     """A Subscriber counts jumps in seq as missed frames (this is where PUB's silent drops show)."""
     import zmq
 
-    ctx = zmq.Context.instance()
+    ctx: zmq.Context = zmq.Context.instance()
     pub = ctx.socket(zmq.PUB)
     pub.setsockopt(zmq.LINGER, 0)
     port = pub.bind_to_random_port("tcp://127.0.0.1")
@@ -108,7 +108,7 @@ def test_subscriber_counts_missed_frames() -> None:
     try:
         with Subscriber(f"tcp://127.0.0.1:{port}", topics=("fap",)) as sub:
             def frame(seq: int) -> list[bytes]:
-                body = {"v": 1, "seq": seq, "t_source": None, "t_recv": 0.0, "t_pub": 0.0, "fap": {},
+                body: dict[str, object] = {"v": 1, "seq": seq, "t_source": None, "t_recv": 0.0, "t_pub": 0.0, "fap": {},
                         "pcs": [], "quality": {}}
                 return [b"fap", msgpack.packb(body)]
             # join: send seq 0 until it arrives
