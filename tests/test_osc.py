@@ -303,13 +303,14 @@ def test_simulator_to_driver_round_trip(driver):
             frame = driver.read(5.0)
             assert frame is not None, f"only {len(got)} frames arrived"
             got.append(frame)
+        assert sim.wait(5)  # before stop(): a stop() is not the end of the recording
     finally:
         sim.stop()
     assert [f.seq for f in got] == list(range(40))
     np.testing.assert_allclose([f.t_source for f in got], np.arange(40) / 200.0, atol=1e-6)
     out = np.array([f.positions for f in got])
     np.testing.assert_array_equal(out, (pos * 10).astype(np.float32).astype(np.float64))  # cm -> mm
-    assert sim.wait(5) and sim.sent == 40
+    assert sim.finished.is_set() and sim.sent == 40
 
 
 def test_simulator_outage_and_subject(driver):
