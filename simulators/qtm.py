@@ -219,8 +219,8 @@ class QTMSimulator(Simulator):
                     self._broadcast(encode_event(Event.RT_FROM_FILE_STARTED))
                 self._publish(int(item.seq), float(item.t_source), item.positions)
             if not run_stop.is_set():  # the recording ended by itself
+                self._recording_ended()  # first: a client that sees NoMoreData sees finished too
                 self.stop_measurement(Event.RT_FROM_FILE_STOPPED)
-                self._recording_ended()
 
     def _publish(self, seq: int, t_source: float, positions: np.ndarray) -> None:
         with self._lock:
