@@ -22,188 +22,20 @@ from __future__ import annotations
 
 import json
 import logging
-import struct
 import subprocess
 import sys
 import tempfile
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from . import UNIT_SCALE, Recording, RecordingError
+from .c3d_scan import UNIT_NAMES, first_value, read_points_builtin, scan_c3d
 
 log = logging.getLogger(__name__)
 
-BLOCK = 512
 EZC3D_TIMEOUT = 60.0  # seconds for the ezc3d child process
-PARAMETER_KEY = 0x50
-PROCESSORS = {84: "Intel", 85: "DEC", 86: "MIPS"}
-_UNIT_NAMES = {"mm": "mm", "cm": "cm", "m": "m"} | {
-    f"{prefix}{spelling}": short
-    for prefix, short in (("milli", "mm"), ("centi", "cm"), ("", "m"))
-    for spelling in ("meter", "meters", "metre", "metres")
-}
-
-
-@dataclass
-class C3DScan:
-    """What the built-in scanner found in a C3D file's header and parameter section.
-
-    Attributes:
-        endian: ``"<"`` or ``">"``.
-        processor: 84 Intel, 85 DEC, 86 MIPS.
-        header: the header words that matter (``points``, ``analog_words``, ``first_frame``,
-            ``last_frame``, ``scale``, ``data_start``, ``analog_per_frame``, ``rate``).
-        groups: group name -> parameter name -> value (a list of str for text, a flat ndarray otherwise).
-        warnings: oddities found while scanning.
-        unsafe: structural damage of the kind that crashes ezc3d (the process, not an exception); a file
-            with any is read by the built-in reader only.
-    """
-
-    endian: str
-    processor: int
-    header: dict[str, Any]
-    groups: dict[str, dict[str, Any]] = field(default_factory=dict)
-    warnings: list[str] = field(default_factory=list)
-    unsafe: list[str] = field(default_factory=list)
-
-    def param(self, group: str, name: str) -> Any:
-        return self.groups.get(group, {}).get(name)
-
-
-def _decode_value(raw: bytes, at: int, endian: str) -> tuple[Any, int]:
-    """One parameter value starting at its type byte; returns (value, index after the data)."""
-    dtype = struct.unpack_from("b", raw, at)[0]
-    ndim = raw[at + 1]
-    if ndim > 7:
-        raise RecordingError(f"{ndim} dimensions (at most 7)")
-    dims = list(raw[at + 2 : at + 2 + ndim])
-    at += 2 + ndim
-    size = {-1: 1, 1: 1, 2: 2, 4: 4}.get(dtype)
-    if size is None:
-        raise RecordingError(f"parameter data type {dtype} is not one of -1, 1, 2, 4")
-    count = int(np.prod(dims)) if dims else 1
-    data = raw[at : at + size * count]
-    if len(data) != size * count:
-        raise RecordingError("a parameter runs past the end of the file")
-    at += size * count
-    if dtype == -1:
-        if ndim <= 1:
-            return [data.decode("latin-1").strip()], at
-        width = dims[0]
-        if width == 0:
-            return [""] * int(np.prod(dims[1:])), at
-        return [data[i : i + width].decode("latin-1").strip() for i in range(0, len(data), width)], at
-    fmt = {1: "i1", 2: "i2", 4: "f4"}[dtype]
-    return np.frombuffer(data, dtype=np.dtype(endian + fmt)).astype(np.float64), at
-
-
-def scan_c3d(raw: bytes) -> C3DScan:
-    """Parse the header and parameter section of C3D bytes (no point data).
-
-    Raises:
-        RecordingError: not a C3D file, or a parameter section that cannot be walked at all.
-    """
-    if len(raw) < BLOCK + 4:
-        raise RecordingError("too short for a C3D file (no header and parameter blocks)")
-    param_block, key = raw[0], raw[1]
-    if key != PARAMETER_KEY:
-        raise RecordingError(f"not a C3D file (byte 2 is 0x{key:02x}, expected 0x50)")
-    pstart = (param_block - 1) * BLOCK
-    if param_block < 2 or pstart + 4 > len(raw):
-        raise RecordingError(f"C3D header points to parameter block {param_block}, outside the file")
-    n_blocks, processor = raw[pstart + 2], raw[pstart + 3]
-    if processor not in PROCESSORS:
-        raise RecordingError(f"unknown C3D processor type {processor} (expected 84, 85 or 86)")
-    endian = ">" if processor == 86 else "<"
-    w = struct.unpack_from(endian + "HHHHHH", raw, 2)
-    scale = struct.unpack_from(endian + "f", raw, 12)[0]
-    data_start, analog_per_frame = struct.unpack_from(endian + "HH", raw, 16)
-    rate = struct.unpack_from(endian + "f", raw, 20)[0]
-    header = {
-        "points": w[0], "analog_words": w[1], "first_frame": w[2], "last_frame": w[3],
-        "scale": scale, "data_start": data_start, "analog_per_frame": analog_per_frame, "rate": rate,
-    }  # fmt: skip
-    scan = C3DScan(endian, processor, header)
-    if header["first_frame"] > header["last_frame"] + 1:
-        scan.warnings.append(f"header first frame {w[2]} is after its last frame {w[3]}")
-        scan.unsafe.append("header frame range reversed")
-    if processor == 85:
-        scan.warnings.append("DEC processor type (VAX floats)")
-
-    ids: dict[int, str] = {}
-    params: list[tuple[int, str, Any]] = []
-    at = pstart + 4
-    end_walk = len(raw)
-    while at + 2 <= end_walk:
-        name_len = abs(struct.unpack_from("b", raw, at)[0])
-        gid = struct.unpack_from("b", raw, at + 1)[0]
-        if name_len == 0 or gid == 0:
-            break
-        name = raw[at + 2 : at + 2 + name_len].decode("latin-1").strip().upper()
-        offset_at = at + 2 + name_len
-        if offset_at + 2 > len(raw):
-            scan.unsafe.append("parameter section ends inside a record")
-            break
-        offset = struct.unpack_from(endian + "h", raw, offset_at)[0]
-        body = offset_at + 2
-        if gid < 0:
-            ids[-gid] = name
-        else:
-            try:
-                value, end = _decode_value(raw, body, endian)
-            except RecordingError as exc:
-                scan.warnings.append(f"parameter {name} unreadable ({exc})")
-                scan.unsafe.append(f"parameter {name} unreadable")
-            else:
-                if offset > 0 and end + 1 > offset_at + offset:
-                    scan.warnings.append(f"parameter {name} runs past its record")
-                    scan.unsafe.append(f"parameter {name} runs past its record")
-                params.append((gid, name, value))
-        if offset <= 0:
-            break
-        at = offset_at + offset
-    walked_blocks = (at - pstart + BLOCK - 1) // BLOCK
-    if n_blocks and walked_blocks > n_blocks:
-        scan.warnings.append(
-            f"parameter section says {n_blocks} block(s) but its records run over {walked_blocks}"
-        )
-    for gid, name, value in params:
-        group = ids.get(gid)
-        if group is None:
-            scan.warnings.append(f"parameter {name} belongs to undeclared group {gid}")
-            continue
-        scan.groups.setdefault(group, {})[name] = value
-    for group in ids.values():
-        scan.groups.setdefault(group, {})
-    point_used = _first(scan.param("POINT", "USED"))
-    if point_used is not None and point_used > 0 and not isinstance(scan.param("POINT", "LABELS"), list):
-        scan.warnings.append("POINT:USED is set but there is no text POINT:LABELS")
-        scan.unsafe.append("points without POINT:LABELS")
-    analog_used = _first(scan.param("ANALOG", "USED"))
-    if analog_used is not None and analog_used > 0:
-        expected = analog_used * header["analog_per_frame"]
-        if header["analog_per_frame"] == 0 or expected != header["analog_words"]:
-            scan.warnings.append(
-                f"ANALOG:USED {analog_used:g} x {header['analog_per_frame']} samples per frame does not match "
-                f"the header's {header['analog_words']} analog words per frame"
-            )
-            scan.unsafe.append("ANALOG:USED inconsistent with the header")
-    for required in ("POINT", "ANALOG", "FORCE_PLATFORM"):
-        if required not in scan.groups:
-            scan.warnings.append(f"no {required} group")
-    return scan
-
-
-def _first(value: Any) -> float | None:
-    """First number of a parameter value, or None."""
-    try:
-        arr = np.asarray(value, dtype=np.float64).ravel()
-    except (TypeError, ValueError):  # text where a number belongs
-        return None
-    return float(arr[0]) if arr.size and np.isfinite(arr[0]) else None
 
 
 def _labels(groups: dict[str, dict[str, Any]], n_points: int, warnings: list[str]) -> tuple[str, ...]:
@@ -246,8 +78,8 @@ def _labels(groups: dict[str, dict[str, Any]], n_points: int, warnings: list[str
 def _units(groups: dict[str, dict[str, Any]], assume: str | None, warnings: list[str]) -> str:
     value = groups.get("POINT", {}).get("UNITS")
     text = str(value[0]).strip().lower() if value else ""
-    if text in _UNIT_NAMES:
-        return _UNIT_NAMES[text]
+    if text in UNIT_NAMES:
+        return UNIT_NAMES[text]
     fallback = assume or "mm"
     warnings.append(f"POINT:UNITS {text!r} not understood; assumed {fallback}" if text
                     else f"no POINT:UNITS; assumed {fallback}")  # fmt: skip
@@ -257,7 +89,7 @@ def _units(groups: dict[str, dict[str, Any]], assume: str | None, warnings: list
 def _first_frame(groups: dict[str, dict[str, Any]], header_first: int) -> int:
     """0-based number of the first frame: TRIAL:ACTUAL_START_FIELD (two 16-bit words) or the header."""
     field_ = groups.get("TRIAL", {}).get("ACTUAL_START_FIELD")
-    if field_ is not None and _first(field_) is not None:
+    if field_ is not None and first_value(field_) is not None:
         words = np.asarray(field_, dtype=np.float64).astype(np.int64) & 0xFFFF
         start = int(words[0] + (words[1] << 16 if len(words) > 1 else 0))
         if start >= 1:
@@ -271,39 +103,6 @@ def _mask_gaps(xyz: np.ndarray, residual: np.ndarray) -> np.ndarray:
     out = xyz.copy()
     out[gaps] = np.nan
     return out
-
-
-def _read_points_builtin(raw: bytes, scan: C3DScan) -> tuple[np.ndarray, np.ndarray]:
-    """(n_frames, n_points, 3) coordinates and (n_frames, n_points) residual words from C3D bytes."""
-    if scan.processor == 85:
-        raise RecordingError("the built-in C3D reader does not read DEC (VAX) floats")
-    h = scan.header
-    n_points = int(_first(scan.param("POINT", "USED")) or h["points"])
-    if n_points < 0:
-        raise RecordingError(f"POINT:USED is {n_points}")
-    scale = _first(scan.param("POINT", "SCALE"))
-    scale = h["scale"] if scale is None else scale
-    start_block = int(_first(scan.param("POINT", "DATA_START")) or h["data_start"])
-    n_frames = h["last_frame"] - h["first_frame"] + 1
-    frames_param = _first(scan.param("POINT", "FRAMES"))
-    if frames_param is not None and frames_param > 0 and int(frames_param) != n_frames:
-        n_frames = int(frames_param) if frames_param > 65535 or n_frames <= 0 else n_frames
-    analog_words = int(h["analog_words"])
-    is_float = scale < 0
-    item = np.dtype(scan.endian + ("f4" if is_float else "i2"))
-    per_frame = 4 * n_points + analog_words
-    begin = (start_block - 1) * BLOCK
-    available = max((len(raw) - begin) // (item.itemsize * per_frame), 0) if per_frame else 0
-    if n_frames > available:
-        scan.warnings.append(f"file holds {available} of the {n_frames} frames its header announces")
-        n_frames = available
-    data = np.frombuffer(raw, dtype=item, count=n_frames * per_frame, offset=begin)
-    frames = data.reshape(n_frames, per_frame)[:, : 4 * n_points].astype(np.float64)
-    frames = frames.reshape(n_frames, n_points, 4)
-    xyz = frames[:, :, :3] * (1.0 if is_float else abs(scale))
-    fourth = frames[:, :, 3]
-    residual = np.where(fourth < 0, -1.0, 0.0) if is_float else fourth
-    return xyz, residual
 
 
 class _EzC3DFailed(Exception):
@@ -405,7 +204,7 @@ def read_c3d(path: str | Path, *, assume_units: str | None = None) -> Recording:
             error = str(exc)
     if xyz is None or residual is None:
         try:
-            xyz, residual = _read_points_builtin(raw, scan)
+            xyz, residual = read_points_builtin(raw, scan)
         except (RecordingError, ValueError) as exc:
             raise RecordingError(f"{p}: cannot read C3D points ({error}; built-in reader: {exc})") from None
         warnings.append(f"points read by the built-in reader ({error})")
@@ -420,13 +219,13 @@ def read_c3d(path: str | Path, *, assume_units: str | None = None) -> Recording:
         if key.startswith("LABELS"):
             groups.setdefault("POINT", {}).setdefault(key, value)
     h = scan.header
-    announced = int(_first(scan.param("POINT", "FRAMES")) or h["last_frame"] - h["first_frame"] + 1)
+    announced = int(first_value(scan.param("POINT", "FRAMES")) or h["last_frame"] - h["first_frame"] + 1)
     if announced != xyz.shape[0] and not any("frames its header announces" in w for w in warnings):
         warnings.append(f"file holds {xyz.shape[0]} of the {announced} frames its header announces")
     n_points = xyz.shape[1]
     labels = _labels(groups, n_points, warnings)
     units = _units(scan.groups, assume_units, warnings)
-    rate = _first(groups.get("POINT", {}).get("RATE")) or header_rate
+    rate = first_value(groups.get("POINT", {}).get("RATE")) or header_rate
     if not rate or rate <= 0:
         raise RecordingError(f"{p}: no usable frame rate in POINT:RATE or the header")
     first = _first_frame(groups, int(header_first))
