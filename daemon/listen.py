@@ -23,6 +23,7 @@ from .fap import FAP_NAMES
 BAR_WIDTH = 40
 HOME_CLEAR = "\x1b[H\x1b[J"
 CLEAR_BELOW = "\x1b[J"
+CLEAR_LINE = "\x1b[K"
 
 
 @dataclass
@@ -166,7 +167,8 @@ def listen(
                 if live and time.monotonic() >= next_draw:
                     next_draw = time.monotonic() + period
                     stream.write(HOME_CLEAR if view.frames <= 1 else "\x1b[H")
-                    stream.write(view.render(sub.stats.missed) + CLEAR_BELOW)
+                    # clear each line's tail too: a line shorter than last time must not keep old characters
+                    stream.write(view.render(sub.stats.missed).replace("\n", CLEAR_LINE + "\n") + CLEAR_BELOW)
                     stream.flush()
         except KeyboardInterrupt:
             pass

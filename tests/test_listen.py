@@ -57,6 +57,9 @@ def test_listen_frames_and_summary(streaming) -> None:
     assert summary.frames == 100 and summary.missed == 0
     assert summary.p50_ms >= 0 and summary.p99_ms >= summary.p50_ms
     assert "\x1b[H" in text and "open_jaw" in text and "frames/s" in text
+    # every redrawn line clears its own tail, so a shorter line leaves nothing of the previous one
+    drawn = [line for line in text.split("\n") if "open_jaw" in line]
+    assert drawn and all(line.endswith("\x1b[K") for line in drawn)
     last = text.strip().splitlines()[-1].replace("\x1b[J", "")
     assert last.startswith("frames 100 in ") and "latency p50" in last
 
