@@ -127,6 +127,9 @@ class Driver(ABC):
         self.stats = DriverStats()
         self.labels: tuple[str, ...] = ()
         self.rate: float | None = None
+        #: units of the positions delivered: every wire protocol here carries millimetres (Vicon, QTM and
+        #: the serial framing by definition, NatNet converted from metres); ``file://`` sets the file's own
+        self.units: str = "mm"
         self.connected = False
         self._backoff = Backoff()
         self._next_try = 0.0

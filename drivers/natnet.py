@@ -110,7 +110,6 @@ class NatNetDriver(Driver):
         self.want_data_port: int | None = opts["data_port"]
         self.timeout: float = opts["timeout"]
         self.keepalive: float = opts["keepalive"]
-        self.units = "mm"
         #: what the server said in SERVERINFO, None until connected
         self.server: ServerInfo | None = None
         #: the protocol version being decoded and the marker set in use
