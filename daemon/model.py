@@ -187,6 +187,7 @@ class Model:
                 raise ModelError(f"extra {name!r} is an object array, which the model file cannot hold")
             arrays[f"extra_{name}"] = np.asarray(value)
         p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
         with p.open("wb") as fh:
             np.savez(fh, **arrays)  # type: ignore[arg-type]
 

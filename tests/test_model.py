@@ -25,7 +25,7 @@ def trained() -> tuple[Model, object]:
 def test_save_load_round_trip_without_pickles(trained, tmp_path) -> None:
     model, _ = trained
     model = model.with_extras(keyframes=np.arange(12.0).reshape(3, 4), names=np.array(["a", "bb"]))
-    path = tmp_path / "m.npz"
+    path = tmp_path / "models" / "m.npz"  # a folder that does not exist yet is created
     model.save(path)
     with np.load(path, allow_pickle=False) as z:
         assert int(z["format_version"]) == FORMAT_VERSION
