@@ -127,9 +127,10 @@ class Driver(ABC):
         self.stats = DriverStats()
         self.labels: tuple[str, ...] = ()
         self.rate: float | None = None
-        #: units of the positions delivered: every wire protocol here carries millimetres (Vicon, QTM and
-        #: the serial framing by definition, NatNet converted from metres); ``file://`` sets the file's own
-        self.units: str = "mm"
+        #: units of the positions delivered (``mm``, ``cm``, ``m``); "" = not known, taken to be the model's.
+        #: Every wire driver here sets ``mm`` (Vicon, QTM, OSC and the serial framing carry millimetres,
+        #: NatNet's metres are converted); ``file://`` sets the file's own.
+        self.units: str = ""
         self.connected = False
         self._backoff = Backoff()
         self._next_try = 0.0

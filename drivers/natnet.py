@@ -98,6 +98,7 @@ class NatNetDriver(Driver):
 
     def __init__(self, url: SourceURL) -> None:
         super().__init__(url)
+        self.units = "mm"  # the protocol carries millimetres
         if not url.host:
             raise SourceURLError(f"{url.raw!r}: no host (expected natnet://HOST[:PORT])")
         if url.path not in ("", "/"):

@@ -64,6 +64,7 @@ class OSCDriver(Driver):
 
     def __init__(self, url: SourceURL) -> None:
         super().__init__(url)
+        self.units = "mm"  # the protocol carries millimetres
         opts = url.options({"rcvbuf": (_positive_int, DEFAULT_RCVBUF), "qtm": (parse_host_port, None)})
         self.host = url.host or "127.0.0.1"
         self.qtm: tuple[str, int] | None = opts["qtm"]

@@ -63,6 +63,7 @@ class SerialDriver(Driver):
 
     def __init__(self, url: SourceURL) -> None:
         super().__init__(url)
+        self.units = "mm"  # the protocol carries millimetres
         opts = url.options({"baud": (_baud, 115200), "request": (_seconds, 1.0)})
         self.device = url.path
         if not self.device:

@@ -67,6 +67,7 @@ class ViconDriver(Driver):
 
     def __init__(self, url: SourceURL) -> None:
         super().__init__(url)
+        self.units = "mm"  # the protocol carries millimetres
         opts = url.options({"subject": (str, None), "mode": (_mode, "push")})
         if not url.host:
             raise SourceURLError(f"{url.raw!r}: no host (expected vicon://HOST[:PORT])")
