@@ -25,6 +25,7 @@ import numpy as np
 
 from .model import Model, ModelError
 from .stabilise import centre_target, fit_rigid, fit_rigid_centred
+from .stabilise_frames import fit_rigid_centred_frames
 
 
 @dataclass(slots=True)
@@ -48,7 +49,26 @@ class FrameResult:
     head_residual: float
 
 
+@dataclass(slots=True)
+class BatchResult:
+    """B processed frames (:meth:`Pipeline.process_batch`); row i is what ``process`` gives frame i.
+
+    Attributes:
+        faps: (B, n_fap) int32; pcs: (B, K) float64; head: B of "ok" / "held" / "lost";
+        filled: B tuples of filled face-marker labels; residual, head_residual: (B,) float64.
+    """
+
+    faps: np.ndarray
+    pcs: np.ndarray
+    head: list[str]
+    filled: list[tuple[str, ...]]
+    residual: np.ndarray
+    head_residual: np.ndarray
+
+
 _CACHE_MAX = 64
+#: from this many frames on, process_batch fits the heads as one element-wise solve (below: one by one)
+BATCH_FIT_MIN = 40
 
 
 class Pipeline:
@@ -116,9 +136,7 @@ class Pipeline:
         head = positions[:nh].tolist()
         fit = fit_rigid_centred(head, self._dc, self._bx, self._by, self._bz, self._gb)
         if fit is None:  # a head marker is missing (NaN), or the set is degenerate
-            keep = [i for i, p in enumerate(head) if p[0] == p[0] and p[1] == p[1] and p[2] == p[2]]
-            if 3 <= len(keep) < nh:
-                fit = fit_rigid([head[i] for i in keep], [self._dst[i] for i in keep])
+            fit = self._fit_one(head)
         if fit is not None:
             r, tr, rms = fit
             self._gflat[:] = (r[0], r[3], r[6], r[1], r[4], r[7], r[2], r[5], r[8], tr[0], tr[1], tr[2])
@@ -153,10 +171,126 @@ class Pipeline:
         np.rint(self._f, out=res.faps, casting="unsafe")
         return res
 
+    def process_batch(self, positions: np.ndarray, t: np.ndarray) -> BatchResult:
+        """Process B frames in order; every frame's numbers equal what :meth:`process` gives for it.
+
+        For frames that backed up (the worker drained more than one): the head fits run as one
+        element-wise solve (:func:`~.stabilise_frames.fit_rigid_centred_frames`, the scalar solver's
+        arithmetic on (B,) arrays) from :data:`BATCH_FIT_MIN` frames on, and the numpy steps as stacked
+        products, which compute each frame's product with the same BLAS call as the single frame. The
+        held/lost head logic runs frame by frame in ``t`` order, carrying its state across batches.
+        ``tests/test_pipeline_batch.py`` holds ``faps``, ``pcs``, ``head``, ``filled``, both residuals and
+        the carried state equal bit for bit to :meth:`process`, for any split of a take into batches.
+
+        Args:
+            positions: (B, len(model.labels), 3) float64 in ``model.labels`` order, NaN = missing.
+            t: (B,) the frames' times in seconds, non-decreasing (a restarted clock: call :meth:`reset`).
+        Returns:
+            a new :class:`BatchResult` (not reused).
+        """
+        pos = np.asarray(positions, dtype=np.float64)
+        nb = pos.shape[0]
+        if pos.shape[1:] != (self._nl, 3):
+            raise ValueError(f"positions must be (B, {self._nl}, 3), got {pos.shape}")
+        nh, nf = self._nh, self._nf
+        ts = np.asarray(t, dtype=np.float64).reshape(nb).tolist()
+        heads = pos[:, :nh]
+        g = np.empty((nb, 4, 3))
+        head_res = np.full(nb, math.nan)
+        fits: list[tuple[tuple[float, ...], tuple[float, float, float], float] | None]
+        if nb >= BATCH_FIT_MIN:
+            r, tr, rms, ok = fit_rigid_centred_frames(heads, self._dc, self._bx, self._by, self._bz, self._gb)
+            g[:, :3, :] = r.reshape(nb, 3, 3).transpose(0, 2, 1)
+            g[:, 3, :] = tr
+            head_res[:] = rms
+            okl = ok.tolist()
+            fits = [None] * nb
+            for i in np.flatnonzero(~ok).tolist():  # missing head markers: the scalar code, as process()
+                fits[i] = self._fit_one(heads[i].tolist())
+        else:
+            okl = [False] * nb
+            fits = [self._fit_one(h) for h in heads.tolist()]
+        status: list[str] = []
+        lost: list[int] = []
+        have, last_t, hold = self._have_pose, self._last_ok_t, self.hold_time
+        cur = self._g.copy()  # the pose a held frame keeps
+        for i in range(nb):
+            fit = fits[i]
+            if okl[i] or fit is not None:
+                if fit is not None:
+                    rr, tt, rms_i = fit
+                    g[i].reshape(-1)[:] = (rr[0], rr[3], rr[6], rr[1], rr[4], rr[7], rr[2], rr[5], rr[8],
+                                           tt[0], tt[1], tt[2])
+                    head_res[i] = rms_i
+                cur = g[i]
+                have = True
+                last_t = ts[i]
+                status.append("ok")
+            else:
+                g[i] = cur
+                head_res[i] = math.nan
+                if have and ts[i] - last_t <= hold:
+                    status.append("held")
+                else:
+                    status.append("lost")
+                    lost.append(i)
+        self._have_pose, self._last_ok_t = have, last_t
+        self._g[:] = cur
+        hom = np.ones((nb, nf, 4))
+        hom[:, :, :3] = pos[:, nh : self._nl]
+        s = np.matmul(hom, g)  # (B, n_face, 3): per frame the (n_face, 4) @ (4, 3) product of process()
+        d = s.reshape(nb, -1)
+        dm = d - self._mu
+        eb = np.ones((nb, self.model.space.k + 1))
+        k = self.model.space.k
+        e = eb[:, :k]
+        e[:] = np.matmul(self._T, dm[:, :, None])[:, :, 0]
+        r2 = np.matmul(dm[:, None, :], dm[:, :, None])[:, 0, 0] - np.matmul(e[:, None, :], e[:, :, None])[:, 0, 0]
+        with np.errstate(invalid="ignore"):
+            residual = np.where(r2 > 0.0, np.sqrt(np.where(r2 > 0.0, r2, 0.0) / nf), 0.0)
+        filled: list[tuple[str, ...]] = [()] * nb
+        gaps = e[:, 0] != e[:, 0]
+        if gaps.any():
+            for i in np.flatnonzero(gaps).tolist():
+                residual[i], filled[i] = self._fill_into(s[i], d[i], eb[i, :k])
+        f = np.matmul(self._ab, eb[:, :, None])[:, :, 0]
+        faps = np.empty((nb, len(self.model.fap_map.numbers)), dtype=np.int32)
+        np.rint(f, out=faps, casting="unsafe")
+        if lost:
+            e[lost] = self._e_neutral
+            faps[lost] = self._f_neutral
+            residual[lost] = math.nan
+            for i in lost:
+                filled[i] = ()
+        # the single-frame state after the last frame, as if it had gone through process()
+        if status[-1] != "lost":  # (process() leaves the stabilised face of a lost frame untouched)
+            self._s[:] = s[-1]
+        res = self._result
+        res.pcs[:] = e[-1]
+        res.faps[:] = faps[-1]
+        res.head, res.filled = status[-1], filled[-1]
+        res.residual, res.head_residual = float(residual[-1]), float(head_res[-1])
+        return BatchResult(faps=faps, pcs=np.ascontiguousarray(e), head=status, filled=filled,
+                           residual=residual, head_residual=head_res)
+
+    def _fit_one(
+        self, head: list[list[float]]
+    ) -> tuple[tuple[float, ...], tuple[float, float, float], float] | None:
+        """The head fit of :meth:`process`: every head marker, else the visible ones (3 or more)."""
+        fit = fit_rigid_centred(head, self._dc, self._bx, self._by, self._bz, self._gb)
+        if fit is None:
+            keep = [i for i, p in enumerate(head) if p[0] == p[0] and p[1] == p[1] and p[2] == p[2]]
+            if 3 <= len(keep) < self._nh:
+                fit = fit_rigid([head[i] for i in keep], [self._dst[i] for i in keep])
+        return fit
+
     def _fill(self, res: FrameResult) -> None:
         """Slow path: some face coordinates are NaN; estimate e from the visible ones."""
-        d = self._d
-        vis_m = np.isfinite(self._s).all(axis=1)
+        res.residual, res.filled = self._fill_into(self._s, self._d, res.pcs)
+
+    def _fill_into(self, s: np.ndarray, d: np.ndarray, e: np.ndarray) -> tuple[float, tuple[str, ...]]:
+        """e (K,) from the visible coordinates of one frame's s (n_face, 3) / d (D,) (a view of s)."""
+        vis_m = np.isfinite(s).all(axis=1)
         key = vis_m.tobytes()
         entry = self._fill_cache.get(key)
         if entry is None:
@@ -173,17 +307,14 @@ class Pipeline:
             entry = (vis, solve, filled)
             self._fill_cache[key] = entry
         vis, solve, filled = entry
-        e = res.pcs
         nv = int(vis.sum())
         if nv == 0:
             e[:] = 0.0
-            res.residual = math.nan
-        else:
-            dv = d[vis] - self._mu[vis]
-            np.dot(solve, dv, out=e)
-            r = dv - e @ self._T[:, vis]
-            res.residual = math.sqrt(float(r @ r) / (nv // 3))
-        res.filled = filled
+            return math.nan, filled
+        dv = d[vis] - self._mu[vis]
+        np.dot(solve, dv, out=e)
+        r = dv - e @ self._T[:, vis]
+        return math.sqrt(float(r @ r) / (nv // 3)), filled
 
     def stabilised(self) -> np.ndarray:
         """(n_face, 3) the last frame's stabilised face markers (NaN where missing); a view, reused."""
