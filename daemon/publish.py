@@ -102,6 +102,39 @@ class Publishers:
             self.fap.write(self.numbers, values)
         return t_pub
 
+    def frames(
+        self,
+        seqs: Sequence[int],
+        t_sources: Sequence[float | None],
+        t_recvs: Sequence[float],
+        faps: np.ndarray,
+        pcs: np.ndarray,
+        heads: Sequence[str],
+        filled: Sequence[Sequence[str]],
+        residual_mm: Sequence[float],
+    ) -> list[float]:
+        """Send B frames, each exactly as :meth:`frame` would (the same bytes); returns the ``t_pub`` list.
+
+        Args:
+            faps: (B, n_fap) int32; pcs: (B, K) float64; the other arguments have one entry per frame.
+        """
+        values = faps.tolist()  # one conversion for the batch instead of two per frame
+        pcl = pcs.tolist()
+        out: list[float] = []
+        zmq_send = self.zmq.send_frame if self.zmq is not None else None
+        numbers = self.numbers
+        for i, seq in enumerate(seqs):
+            if zmq_send is not None:
+                out.append(zmq_send(seq, t_sources[i], t_recvs[i], numbers, values[i], pcl[i], heads[i],
+                                    filled[i], residual_mm[i]))
+            else:
+                out.append(time.time())
+            if self.osc is not None:
+                self.osc.send_frame(seq, t_sources[i], faps[i])
+            if self.fap is not None:
+                self.fap.write(numbers, values[i])
+        return out
+
     def status(self, status: Mapping[str, Any]) -> None:
         if self.zmq is not None:
             self.zmq.send_status(status)

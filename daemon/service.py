@@ -8,7 +8,9 @@ Threads (each creates and closes the sockets it uses):
   ``drop-oldest``: a short queue whose oldest frame makes room, counted as ``dropped``). No sleeps.
 - **worker** maps labels to the model's order (:class:`~.labelmap.LabelMap`), runs
   :meth:`Pipeline.process`, publishes (:class:`~.publish.Publishers`), swaps in a reloaded model or a
-  re-taken neutral face between frames, and publishes ``status`` about once a second.
+  re-taken neutral face between frames, and publishes ``status`` about once a second. When it drains
+  more than one frame (they backed up), it runs them through :meth:`Pipeline.process_batch`, which gives
+  every frame the same numbers as ``process`` (bit for bit) at a fraction of the cost per frame.
 - **control** answers the REP socket (:mod:`.control`).
 
 ``Service(config).start()`` returns once every socket is bound (or raises ``PublishError`` naming the
@@ -111,6 +113,9 @@ class Service:
         self._started = False
         self.failure: str | None = None
         self._old_switch: float | None = None
+        self._batch_buf = np.empty((0, 0, 3))  # the worker's (B, n_labels, 3) positions for process_batch
+        #: frames that went through Pipeline.process_batch (drained with others), of counters.frames_out
+        self.batched = 0
 
     # -- lifecycle ---------------------------------------------------------------------------------------
     def start(self) -> Service:
@@ -242,6 +247,9 @@ class Service:
         publish = pubs.frame
         while True:
             frames = frames_q.get_all(0.1)
+            if len(frames) > 1 and self._work_batch(frames, pipeline, labelmap, pubs, mm, last_t):
+                last_t = frames[-1].t_source if frames[-1].t_source is not None else frames[-1].t_recv
+                frames = []
             for frame in frames:
                 pos = labelmap.apply(frame)
                 t = frame.t_source if frame.t_source is not None else frame.t_recv
@@ -298,6 +306,55 @@ class Service:
             self.notifier.watchdog(now)
             if self._stop.is_set() and self._capture_done.is_set() and not len(frames_q):
                 break
+
+    def _work_batch(self, frames: list, pipeline: Pipeline, labelmap: LabelMap, pubs: Publishers, mm: float,
+                    last_t: float) -> bool:
+        """Frames that backed up, through :meth:`Pipeline.process_batch` (the same numbers as one by one).
+
+        Returns False, having changed nothing, when the batch must go frame by frame instead: a source
+        clock that restarts within it (the head hold is reset there), or a pipeline failure (then each
+        frame is tried alone, so a failing frame is counted as one error and the others still go out).
+        """
+        c = self.counters
+        nb = len(frames)
+        ts = [f.t_source if f.t_source is not None else f.t_recv for f in frames]
+        if ts[0] < last_t or any(b < a for a, b in zip(ts, ts[1:])):  # noqa: B905 (same lengths)
+            return False
+        buf = self._batch_buf
+        if buf.shape[0] < nb or buf.shape[1] != len(labelmap.labels):
+            buf = self._batch_buf = np.empty((max(nb, 2 * buf.shape[0]), len(labelmap.labels), 3))
+        pos = buf[:nb]
+        apply = labelmap.apply
+        for i, frame in enumerate(frames):
+            pos[i] = apply(frame)
+        saved = (pipeline._have_pose, pipeline._last_ok_t, pipeline._g.copy())
+        try:
+            res = pipeline.process_batch(pos, np.array(ts))
+        except Exception:
+            pipeline._have_pose, pipeline._last_ok_t, pipeline._g[:] = saved
+            log.debug("batch of %d frames failed: going frame by frame", nb, exc_info=True)
+            return False
+        neutral = self._neutral
+        if neutral is not None:
+            for i, frame in enumerate(frames):
+                neutral.add(pos[i], frame.t_recv)
+        t_pubs = pubs.frames([f.seq for f in frames], [f.t_source for f in frames], [f.t_recv for f in frames],
+                             res.faps, res.pcs, res.head, res.filled, (res.residual * mm).tolist())
+        lat = c.latency
+        mask = len(lat) - 1
+        n_out = c.frames_out
+        for i, frame in enumerate(frames):
+            lat[(n_out + i) & mask] = t_pubs[i] - frame.t_recv
+        c.frames_out = n_out + nb
+        self.batched += nb
+        c.filled += sum(1 for f in res.filled if f)
+        for h in res.head:
+            if h != "ok":
+                if h == "held":
+                    c.head_held += 1
+                else:
+                    c.head_lost += 1
+        return True
 
     def _take_swap(self) -> Model | None:
         """The model to run from the next frame on: a reloaded one, a re-taken neutral, or both."""

@@ -380,3 +380,44 @@ def test_labelmap_reorders_scales_and_blanks_invalid_and_absurd_markers() -> Non
     got = lm.apply(frame)
     np.testing.assert_array_equal(got, [[30, 40, 50], [60, 70, 80], [np.nan] * 3, [0, 10, 20]])
     assert lm.missing == ("d",) and lm.remaps == 2
+
+
+def test_frames_that_back_up_go_through_the_batch_path_with_the_offline_numbers() -> None:
+    """Frames put in the queue faster than the worker drains them are processed as batches; every frame
+    the subscriber gets (faps, pcs, head state, filled markers) equals Pipeline.process frame by frame."""
+    data = ROOT / "daemon" / "data"
+    model = Model.load(data / "jaw-model.npz")
+    rec = load_recording(data / "jaw.c3d").slice(600, 1000)
+    pos = rec.positions.copy()
+    col = {label: i for i, label in enumerate(rec.labels)}
+    head = [col[label] for label in model.head_labels]
+    face = [col[label] for label in model.face_labels]
+    pos[20:50, face[3]] = np.nan  # an occluded face marker: filled
+    pos[80:120, head[0]] = np.nan  # one head marker of four missing
+    pos[150:153][:, head] = np.nan  # the head for 3 frames: held
+    pos[200:260][:, head] = np.nan  # the head for a second: held, then lost
+    driver = ListDriver(rec.labels, pos[:0], rec.times[:0])  # sends nothing: the test fills the queue
+    svc = Service(make_config(), model=model, driver=driver).start()
+    try:
+        with Subscriber(svc.endpoints["zmq"]) as sub:
+            wait_subscribed(sub)
+            for k in range(rec.n_frames):
+                svc.queue.put(MarkerFrame.from_positions(k, rec.labels, pos[k], t_source=float(rec.times[k]),
+                                                         t_recv=time.time()))
+            got = collect(sub, rec.n_frames)
+        wait_until(lambda: svc.counters.frames_out == rec.n_frames, timeout=10)
+    finally:
+        assert svc.stop()
+    assert [f.seq for f in got] == list(range(rec.n_frames))
+    assert svc.batched > rec.n_frames // 2, "the frames did not back up into batches"
+    offline = Pipeline(model)
+    order = rec.indices(model.labels)
+    heads = []
+    for f in got:
+        res = offline.process(pos[f.seq][order], float(rec.times[f.seq]))
+        assert f.faps == dict(zip(model.fap_map.numbers, res.faps.tolist(), strict=True)), f.seq
+        assert f.pcs == res.pcs.tolist(), f.seq
+        assert (f.quality["head"], tuple(f.quality["filled"])) == (res.head, res.filled), f.seq
+        heads.append(res.head)
+    assert {"ok", "held", "lost"} <= set(heads)
+    assert svc.counters.head_held == heads.count("held") and svc.counters.head_lost == heads.count("lost")
