@@ -192,8 +192,8 @@ def test_estimate_rate():
     assert estimate_rate(np.array([0, 1, 2, 3]), np.array([0.0, 0.5, 1.0, 1.5]), 1e-3) == 2.0
 
 
-@pytest.mark.parametrize("protocol", ["vicon", "qtm"])
-def test_tcp_protocols_simulate_record_round_trip(source, tmp_path, protocol):
+@pytest.mark.parametrize("protocol", ["vicon", "qtm", "natnet"])
+def test_networked_protocols_simulate_record_round_trip(source, tmp_path, protocol):
     pytest.importorskip(f"visemespace.simulators.{protocol}")
     rec, path = source
     sim = Simulate(protocol, str(path), "--loop", "--speed", "4")
