@@ -323,10 +323,7 @@ class Service:
         buf = self._batch_buf
         if buf.shape[0] < nb or buf.shape[1] != len(labelmap.labels):
             buf = self._batch_buf = np.empty((max(nb, 2 * buf.shape[0]), len(labelmap.labels), 3))
-        pos = buf[:nb]
-        apply = labelmap.apply
-        for i, frame in enumerate(frames):
-            pos[i] = apply(frame)
+        pos = labelmap.apply_batch(frames, buf)
         saved = (pipeline._have_pose, pipeline._last_ok_t, pipeline._g.copy())
         try:
             res = pipeline.process_batch(pos, np.array(ts))
