@@ -444,7 +444,7 @@ def test_labelmap_apply_batch_equals_apply_frame_by_frame(source_units: str) -> 
     want = np.array([one.apply(f).copy() for f in frames])
     many = LabelMap(model_labels, units="mm", source_units=source_units)
     out = np.full((64, 4, 3), -1.0)
-    got = []
+    got: list[np.ndarray] = []
     for a, b in ((0, 1), (1, 12), (12, 40), (40, 64), (64, 100), (100, 120)):  # clean and mixed batches
         got.extend(x.copy() for x in many.apply_batch(frames[a:b], out))
     np.testing.assert_array_equal(np.array(got), want)
