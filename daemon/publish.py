@@ -118,21 +118,18 @@ class Publishers:
         Args:
             faps: (B, n_fap) int32; pcs: (B, K) float64; the other arguments have one entry per frame.
         """
-        values = faps.tolist()  # one conversion for the batch instead of two per frame
-        pcl = pcs.tolist()
-        out: list[float] = []
-        zmq_send = self.zmq.send_frame if self.zmq is not None else None
         numbers = self.numbers
-        for i, seq in enumerate(seqs):
-            if zmq_send is not None:
-                out.append(zmq_send(seq, t_sources[i], t_recvs[i], numbers, values[i], pcl[i], heads[i],
-                                    filled[i], residual_mm[i]))
-            else:
-                out.append(time.time())
-            if self.osc is not None:
+        if self.zmq is not None:
+            out = self.zmq.send_frames(seqs, t_sources, t_recvs, numbers, faps, pcs.tolist(), heads, filled,
+                                       residual_mm)
+        else:
+            out = [time.time()] * len(seqs)
+        if self.osc is not None:
+            for i, seq in enumerate(seqs):
                 self.osc.send_frame(seq, t_sources[i], faps[i])
-            if self.fap is not None:
-                self.fap.write(numbers, values[i])
+        if self.fap is not None:
+            for row in faps.tolist():
+                self.fap.write(numbers, row)
         return out
 
     def status(self, status: Mapping[str, Any]) -> None:

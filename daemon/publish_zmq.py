@@ -19,10 +19,13 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgpack
 import zmq
+
+if TYPE_CHECKING:
+    import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -148,11 +151,42 @@ class ZmqPublisher:
         those of ``packb(fap_message(...))`` (a test holds them equal); nothing is copied from the lists
         ``ndarray.tolist()`` gave.
         """
+        return self._send_fap(seq, t_source, t_recv, self._pack_pairs(list(zip(numbers, values, strict=True))),
+                              pcs, head, filled, residual_mm)
+
+    def send_frames(
+        self,
+        seqs: Sequence[int],
+        t_sources: Sequence[float | None],
+        t_recvs: Sequence[float],
+        numbers: Sequence[int],
+        faps: np.ndarray,
+        pcs: Sequence[Sequence[float]],
+        heads: Sequence[str],
+        filled: Sequence[Sequence[str]],
+        residual_mm: Sequence[float],
+    ) -> list[float]:
+        """Publish B frames, each exactly as :meth:`send_frame` would (the same bytes); the ``t_pub`` list.
+
+        (Encoding the batch's ``fap`` maps at once with numpy was measured slower than msgpack's
+        ``pack_map_pairs`` per frame, ~8 vs ~6 us per frame at 30 FAPs, so each map is packed alone.)
+
+        Args:
+            faps: (B, n_fap) integer array, columns in ``numbers`` order; pcs: B lists of floats.
+        """
+        pairs = self._pack_pairs
+        maps = [pairs(list(zip(numbers, v, strict=True))) for v in faps.tolist()]
+        send = self._send_fap
+        return [send(seq, t_sources[i], t_recvs[i], maps[i], pcs[i], heads[i], filled[i], residual_mm[i])
+                for i, seq in enumerate(seqs)]
+
+    def _send_fap(self, seq: int, t_source: float | None, t_recv: float, fap_map: bytes,
+                  pcs: Sequence[float], head: str, filled: Sequence[str], residual_mm: float) -> float:
         t_pub = time.time()
         pack = self._pack
         payload = b"".join((
             _K_SEQ, pack(seq), _K_T_SOURCE, pack(t_source), _K_T_RECV, pack(t_recv), _K_T_PUB, pack(t_pub),
-            _K_FAP, self._pack_pairs(list(zip(numbers, values, strict=True))),
+            _K_FAP, fap_map,
             _K_PCS, pack(pcs if type(pcs) is list else list(pcs)),
             _K_QUALITY, pack({"head": head, "filled": filled if type(filled) is list else list(filled),
                               "residual_mm": residual_mm}),

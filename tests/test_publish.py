@@ -280,3 +280,30 @@ def test_composed_fap_payload_is_byte_identical_to_packing_fap_message(ctx: zmq.
             pub.send_frame(1, None, 0.0, numbers, [1, 2], [], "ok", (), 0.0)
     finally:
         pub.close()
+
+
+@pytest.mark.parametrize("batch", [2, 8, 50])
+def test_send_frames_sends_the_bytes_of_send_frame(ctx: zmq.Context, batch: int) -> None:
+    import msgpack
+    import numpy as np
+
+    pub = ZmqPublisher("tcp://127.0.0.1:0", hwm=0, context=ctx)
+    sent: list[bytes] = []
+    pub._send = lambda data, flags: sent.append(bytes(data))
+    try:
+        rng = np.random.default_rng(batch)
+        numbers = tuple(range(3, 69))
+        faps = rng.integers(-70000, 70000, (batch, len(numbers))).astype(np.int32)
+        pcs = rng.normal(size=(batch, 7)).tolist()
+        heads = ["ok", "held", "lost"] * batch
+        filled = [(), ("a", "b")] * batch
+        t_pubs = pub.send_frames(list(range(batch)), [None, 1.5] * batch, [1.7e9 + i for i in range(batch)],
+                                 numbers, faps, pcs, heads, filled, [0.25 * i for i in range(batch)])
+        assert len(sent) == 2 * batch and pub.sent == batch
+        for i in range(batch):
+            want = msgpack.packb(fap_message(i, [None, 1.5][i % 2], 1.7e9 + i, t_pubs[i], numbers,
+                                             faps[i].tolist(), pcs[i], heads[i], filled[i], 0.25 * i),
+                                 use_bin_type=True)
+            assert sent[2 * i] == b"fap" and sent[2 * i + 1] == want, i
+    finally:
+        pub.close()
