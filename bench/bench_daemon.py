@@ -258,7 +258,7 @@ def main() -> None:
     print("  highest lossless rate, Vicon ServerPush (simulator replaying the take faster):")
     best = {"relay": 0.0, "daemon": 0.0}
     for mode in ("relay", "daemon"):
-        for speed in (50.0, 100.0, 133.0, 166.0, 250.0, 333.0):
+        for speed in (50.0, 100.0, 133.0, 166.0, 200.0, 250.0, 333.0):
             ok, delivered = push_run(mode, speed, 2.0, model_path, rec)
             print(f"    {mode:<6} offered {60 * speed:8.0f} Hz: delivered {delivered:8.0f}/s "
                   f"{'lossless' if ok else 'LOSS or behind'}", flush=True)
