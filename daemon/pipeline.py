@@ -67,6 +67,8 @@ class BatchResult:
 
 
 _CACHE_MAX = 64
+#: below this many frames, process_batch runs process() per frame (the batch's fixed cost is ~60 us)
+BATCH_MIN = 6
 #: from this many frames on, process_batch fits the heads as one element-wise solve (below: one by one)
 BATCH_FIT_MIN = 40
 
@@ -174,7 +176,8 @@ class Pipeline:
     def process_batch(self, positions: np.ndarray, t: np.ndarray) -> BatchResult:
         """Process B frames in order; every frame's numbers equal what :meth:`process` gives for it.
 
-        For frames that backed up (the worker drained more than one): the head fits run as one
+        For frames that backed up (the worker drained more than one); fewer than :data:`BATCH_MIN` simply
+        go through :meth:`process` one by one. Otherwise the head fits run as one
         element-wise solve (:func:`~.stabilise_frames.fit_rigid_centred_frames`, the scalar solver's
         arithmetic on (B,) arrays) from :data:`BATCH_FIT_MIN` frames on, and the numpy steps as stacked
         products, which compute each frame's product with the same BLAS call as the single frame. The
@@ -194,6 +197,8 @@ class Pipeline:
             raise ValueError(f"positions must be (B, {self._nl}, 3), got {pos.shape}")
         nh, nf = self._nh, self._nf
         ts = np.asarray(t, dtype=np.float64).reshape(nb).tolist()
+        if nb < BATCH_MIN:  # a few frames: process() one by one is cheaper than the batch's fixed cost
+            return self._one_by_one(pos, ts)
         heads = pos[:, :nh]
         g = np.empty((nb, 4, 3))
         head_res = np.full(nb, math.nan)
@@ -272,6 +277,25 @@ class Pipeline:
         res.residual, res.head_residual = float(residual[-1]), float(head_res[-1])
         return BatchResult(faps=faps, pcs=np.ascontiguousarray(e), head=status, filled=filled,
                            residual=residual, head_residual=head_res)
+
+    def _one_by_one(self, pos: np.ndarray, ts: list[float]) -> BatchResult:
+        nb = len(ts)
+        faps = np.empty((nb, len(self.model.fap_map.numbers)), dtype=np.int32)
+        pcs = np.empty((nb, self.model.space.k))
+        residual = np.empty(nb)
+        head_res = np.empty(nb)
+        heads: list[str] = []
+        filled: list[tuple[str, ...]] = []
+        for i in range(nb):
+            r = self.process(pos[i], ts[i])
+            faps[i] = r.faps
+            pcs[i] = r.pcs
+            residual[i] = r.residual
+            head_res[i] = r.head_residual
+            heads.append(r.head)
+            filled.append(r.filled)
+        return BatchResult(faps=faps, pcs=pcs, head=heads, filled=filled, residual=residual,
+                           head_residual=head_res)
 
     def _fit_one(
         self, head: list[list[float]]

@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from visemespace.daemon.layout import load_layout
 from visemespace.daemon.model import Model, train
-from visemespace.daemon.pipeline import BATCH_FIT_MIN, Pipeline
+from visemespace.daemon.pipeline import BATCH_FIT_MIN, BATCH_MIN, Pipeline
 from visemespace.daemon.stabilise import centre_target, fit_rigid_centred
 from visemespace.daemon.stabilise_frames import fit_rigid_centred_frames
 from visemespace.daemon.synthetic import synthetic_face
@@ -93,7 +93,7 @@ def synth() -> tuple[Model, np.ndarray, np.ndarray]:
     return model, pos, t
 
 
-@pytest.mark.parametrize("size", [1, 7, 64, 256, 10_000])
+@pytest.mark.parametrize("size", [1, 5, 7, 16, 64, 256, 10_000])
 @pytest.mark.parametrize("take", ["jaw", "synth"])
 def test_batches_of_fixed_size_equal_one_by_one(take: str, size: int, request: pytest.FixtureRequest) -> None:
     model, pos, t = request.getfixturevalue(take)
@@ -172,8 +172,9 @@ def test_batch_rejects_a_wrong_shape(jaw) -> None:
         Pipeline(model).process_batch(pos[:5, :-1], t[:5])
 
 
-def test_batch_fit_threshold_is_within_the_tested_sizes() -> None:
-    assert 7 < BATCH_FIT_MIN <= 64  # sizes 1 and 7 test the scalar fits, 64 and up the batch solve
+def test_batch_thresholds_are_within_the_tested_sizes() -> None:
+    # size 5 tests process() per frame, 7 and 16 the batch with scalar fits, 64 and up the batch solve
+    assert 5 < BATCH_MIN <= 7 and 16 < BATCH_FIT_MIN <= 64
 
 
 def test_lost_frames_in_a_batch_give_the_neutral_face(jaw) -> None:
