@@ -64,6 +64,10 @@ def serve(mode: str, url: str, endpoint: str, model_path: str) -> None:
         if "BENCH_SWITCH_INTERVAL" in os.environ:  # for experiments: [pipeline] switch_interval
             cfg = replace(cfg, pipeline=replace(cfg.pipeline,
                                                 switch_interval=float(os.environ["BENCH_SWITCH_INTERVAL"])))
+        if "BENCH_BATCH_FRAMES" in os.environ:  # for experiments: batch from this many drained frames
+            from visemespace.daemon import service
+
+            service.BATCH_FRAMES = int(os.environ["BENCH_BATCH_FRAMES"])
         svc = Service(cfg, freeze_gc=True).start()  # as `visemespace run`
         print("ready", flush=True)
         while not stop["flag"] and not svc.wait(0.1):

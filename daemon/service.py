@@ -46,6 +46,8 @@ log = logging.getLogger(__name__)
 __all__ = ["FrameQueue", "Service", "ServiceError", "check_model", "load_model"]
 
 STATUS_INTERVAL = 1.0
+#: the worker runs frames through Pipeline.process_batch when it drained at least this many at once
+BATCH_FRAMES = 2
 
 
 class ServiceError(ValueError):
@@ -247,7 +249,7 @@ class Service:
         publish = pubs.frame
         while True:
             frames = frames_q.get_all(0.1)
-            if len(frames) > 1 and self._work_batch(frames, pipeline, labelmap, pubs, mm, last_t):
+            if len(frames) >= BATCH_FRAMES and self._work_batch(frames, pipeline, labelmap, pubs, mm, last_t):
                 last_t = frames[-1].t_source if frames[-1].t_source is not None else frames[-1].t_recv
                 frames = []
             for frame in frames:
