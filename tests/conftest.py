@@ -7,7 +7,10 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from visemespace.drivers.recordings import Recording
 
 ROOT = Path(__file__).resolve().parent.parent
 SHARED_DATA = ROOT.parent / "shared" / "data" / "animface"
@@ -38,3 +41,12 @@ def wait_until(predicate: Callable[[], object], timeout: float = 5.0, interval: 
         if time.monotonic() > deadline:
             pytest.fail(f"condition not met within {timeout} s: {predicate}")
         time.sleep(interval)
+
+
+def make_rec(n_frames=7, labels=("a", "b", "c"), *, dtype=np.float64, seed=0, **kw) -> Recording:
+    """A small take with two gaps; values rounded through ``dtype``."""
+    rng = np.random.default_rng(seed)
+    pos = (rng.normal(size=(n_frames, len(labels), 3)) * 100).astype(dtype).astype(np.float64)
+    pos[2, 1] = np.nan
+    pos[4, 0] = np.nan
+    return Recording(labels, pos, kw.pop("rate", 120.0), **kw)
