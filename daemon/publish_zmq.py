@@ -191,25 +191,25 @@ class ZmqPublisher:
             _K_QUALITY, pack({"head": head, "filled": filled if type(filled) is list else list(filled),
                               "residual_mm": residual_mm}),
         ))
-        try:
-            self._send(TOPIC_FAP, _MORE)
-            self._send(payload, _LAST)
-        except zmq.Again:
-            self.dropped += 1
-        else:
+        if self._send_message(TOPIC_FAP, payload):
             self.sent += 1
         return t_pub
 
     def send_status(self, status: Mapping[str, Any]) -> None:
         """Publish a ``status`` message (any msgpack-able map)."""
         payload = self._pack(dict(status))
+        if self._send_message(TOPIC_STATUS, payload):
+            self.status_sent += 1
+
+    def _send_message(self, topic: bytes, payload: bytes) -> bool:
+        """Send topic + payload without blocking; False (and counted in ``dropped``) if ZeroMQ refused it."""
         try:
-            self._send(TOPIC_STATUS, _MORE)
+            self._send(topic, _MORE)
             self._send(payload, _LAST)
         except zmq.Again:
             self.dropped += 1
-        else:
-            self.status_sent += 1
+            return False
+        return True
 
     def close(self) -> None:
         self._sock.close(0)
