@@ -11,6 +11,10 @@ process is the source and the subscriber. Data: the bundled jaw take and model (
    simulator replays the take at increasing speed): lossless = every frame number arrives at the
    subscriber, at the offered rate.
 3. CPU per frame at 250 Hz: the child's user+system CPU time over a paced OSC window, divided by frames.
+
+Environment (for experiments): ``BENCH_PARTS`` = comma list of ``latency``, ``cpu``, ``lossless`` (default
+all three); ``BENCH_SWITCH_INTERVAL`` = the daemon's ``[pipeline] switch_interval``; ``BENCH_BATCH_FRAMES`` =
+the drained-frame count from which the worker batches.
 """
 
 from __future__ import annotations
@@ -234,6 +238,16 @@ def main() -> None:
           "source -> child (relay | daemon) -> subscriber, one host")
 
     reps = 3
+    parts = set(os.environ.get("BENCH_PARTS", "latency,cpu,lossless").split(","))
+    if "latency" in parts:
+        latency(model_path, rec, reps)
+    if "cpu" in parts:
+        cpu_per_frame(model_path, rec, reps)
+    if "lossless" in parts:
+        lossless(model_path, rec)
+
+
+def latency(model_path: Path, rec, reps: int) -> None:
     print(f"  latency, OSC source -> ZMQ subscriber (ms), median of {reps} alternating runs:")
     for rate, seconds in ((120.0, 3.0), (1000.0, 3.0)):
         runs: dict[str, list[list[float]]] = {"relay": [], "daemon": []}
@@ -251,6 +265,8 @@ def main() -> None:
         print(f"  {f'{rate:g} Hz p99 added by the daemon (daemon - relay, per run)':<52} "
               + " ".join(f"{x:.3f}" for x in added) + " ms")
 
+
+def cpu_per_frame(model_path: Path, rec, reps: int) -> None:
     print(f"  CPU per frame at 250 Hz (child user+system), median of {reps}:")
     cpu: dict[str, list[float]] = {"relay": [], "daemon": []}
     for _ in range(reps):
@@ -259,6 +275,8 @@ def main() -> None:
             cpu[m].append(c / n * 1e6)
     row("daemon CPU per frame", float(np.median(cpu["daemon"])), "us", float(np.median(cpu["relay"])), "relay")
 
+
+def lossless(model_path: Path, rec) -> None:
     print("  highest lossless rate, Vicon ServerPush (simulator replaying the take faster):")
     best = {"relay": 0.0, "daemon": 0.0}
     for mode in ("relay", "daemon"):

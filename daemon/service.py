@@ -125,6 +125,7 @@ class Service:
         if self._started:
             raise RuntimeError("service already started")
         self._started = True
+        warm_up()
         swi = self.config.pipeline.switch_interval
         if swi > 0:
             self._old_switch = sys.getswitchinterval()
@@ -414,6 +415,16 @@ class Service:
             raise ServiceError(req.error)
         self.counters.neutral_retakes += 1
         return req.result
+
+
+def warm_up() -> None:
+    """Pay the status path's one-time costs before frames flow, not in the worker mid-stream.
+
+    The first ``np.percentile`` of a process imports ``numpy.ma`` (~20 ms, more on a busy host): left to
+    the first status message (the status latency percentiles, one second into the stream) it stalled
+    the worker for 25-50 ms, which was the 1 kHz p99 on its own (~30 frames of 3000 waited behind it).
+    """
+    np.percentile(np.zeros(4), [50, 90, 99, 100])
 
 
 def load_model(config: Config) -> Model:

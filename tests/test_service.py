@@ -450,3 +450,22 @@ def test_labelmap_apply_batch_equals_apply_frame_by_frame(source_units: str) -> 
     np.testing.assert_array_equal(np.array(got), want)
     assert (many.rejected, many.remaps, many.missing) == (one.rejected, one.remaps, one.missing)
     assert many.rejected == 2
+
+
+def test_warm_up_leaves_the_status_percentiles_no_import_to_do() -> None:
+    """The first np.percentile of a process imports numpy.ma (tens of ms): warm_up (run by Service.start)
+    pays it before frames flow, so the first status message does not stall the worker mid-stream."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import numpy as np\n"
+        "from visemespace.daemon.service import warm_up\n"
+        "warm_up()\n"
+        "before = set(sys.modules)\n"
+        "np.percentile(np.arange(10.0), [50, 90, 99, 100])\n"
+        "print(sorted(set(sys.modules) - before))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
