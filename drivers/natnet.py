@@ -58,7 +58,7 @@ from .natnet_codec import (
     parse_frame,
     parse_version,
 )
-from .urls import SourceURL, SourceURLError, parse_seconds
+from .urls import SourceURL, parse_seconds
 
 log = logging.getLogger(__name__)
 
@@ -99,10 +99,7 @@ class NatNetDriver(Driver):
     def __init__(self, url: SourceURL) -> None:
         super().__init__(url)
         self.units = "mm"  # the protocol carries millimetres
-        if not url.host:
-            raise SourceURLError(f"{url.raw!r}: no host (expected natnet://HOST[:PORT])")
-        if url.path not in ("", "/"):
-            raise SourceURLError(f"{url.raw!r}: natnet:// takes no path")
+        url.require_host()
         opts = url.options(OPTIONS)
         self.host = url.host
         self.port = url.port if url.port is not None else COMMAND_PORT

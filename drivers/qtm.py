@@ -57,7 +57,7 @@ from .qtm_codec import (
     parse_version,
     version_key,
 )
-from .urls import SourceURL, SourceURLError, parse_bool, parse_seconds
+from .urls import SourceURL, parse_bool, parse_seconds
 
 log = logging.getLogger(__name__)
 
@@ -99,10 +99,7 @@ class QTMDriver(Driver):
     def __init__(self, url: SourceURL) -> None:
         super().__init__(url)
         self.units = "mm"  # the protocol carries millimetres
-        if not url.host:
-            raise SourceURLError(f"{url.raw!r}: no host (expected qtm://HOST[:PORT])")
-        if url.path not in ("", "/"):
-            raise SourceURLError(f"{url.raw!r}: qtm:// takes no path")
+        url.require_host()
         opts = url.options(OPTIONS)
         self.host = url.host
         self.port = url.port if url.port is not None else DEFAULT_PORT

@@ -69,10 +69,7 @@ class ViconDriver(Driver):
         super().__init__(url)
         self.units = "mm"  # the protocol carries millimetres
         opts = url.options({"subject": (str, None), "mode": (_mode, "push")})
-        if not url.host:
-            raise SourceURLError(f"{url.raw!r}: no host (expected vicon://HOST[:PORT])")
-        if url.path not in ("", "/"):
-            raise SourceURLError(f"{url.raw!r}: vicon:// takes no path, got {url.path!r}")
+        url.require_host()
         if opts["subject"] == "":
             raise SourceURLError(f"{url.raw!r}: subject= needs a name")
         self.host = url.host
