@@ -50,3 +50,15 @@ def make_rec(n_frames=7, labels=("a", "b", "c"), *, dtype=np.float64, seed=0, **
     pos[2, 1] = np.nan
     pos[4, 0] = np.nan
     return Recording(labels, pos, kw.pop("rate", 120.0), **kw)
+
+
+def jaw_with_gaps(folder: Path, n_frames: int = 300) -> Recording:
+    """The first ``n_frames`` of the real jaw take (cm), one marker occluded for 20 frames and a frame with
+    three markers missing; named ``jaw-gaps``."""
+    from visemespace.drivers.recordings import load_recording
+
+    rec = load_recording(folder / "JawMoCap.csv", assume_units="cm").slice(0, n_frames)  # cm: see its README
+    pos = rec.positions.copy()
+    pos[40:60, 5] = np.nan
+    pos[100, :3] = np.nan
+    return Recording(rec.labels, pos, rec.rate, rec.units, name="jaw-gaps")

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import free_port, wait_until
+from conftest import free_port, jaw_with_gaps, wait_until
 
 from visemespace.drivers import MarkerFrame, SourceURLError, open_source
 from visemespace.drivers.natnet import NatNetDriver
@@ -27,7 +27,7 @@ from visemespace.drivers.natnet_codec import (
     encode_request,
     encode_server_info,
 )
-from visemespace.drivers.recordings import Recording, load_recording
+from visemespace.drivers.recordings import Recording
 from visemespace.simulators.natnet import NatNetSimulator
 from visemespace.simulators.replay import Faults, ReplayOptions
 
@@ -41,13 +41,10 @@ def no_leftover_threads():
 
 @pytest.fixture
 def jaw(animface) -> Recording:
-    """300 frames of the real jaw take (cm) with gaps punched in."""
-    rec = load_recording(animface / "JawMoCap.csv", assume_units="cm").slice(0, 300)
-    pos = rec.positions.copy()
-    pos[40:60, 5] = np.nan  # a marker occluded for 20 frames
-    pos[100, :3] = np.nan
-    pos[120:300, 7] = np.nan  # one never seen again
-    return Recording(rec.labels, pos, rec.rate, rec.units, name="jaw-gaps")
+    """300 frames of the real jaw take (cm) with gaps punched in, and one marker never seen after frame 120."""
+    rec = jaw_with_gaps(animface)
+    rec.positions[120:300, 7] = np.nan
+    return rec
 
 
 def _read(driver, n: int, timeout: float = 10.0) -> list[MarkerFrame]:

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import free_port, wait_until
+from conftest import free_port, jaw_with_gaps, wait_until
 
 from visemespace.drivers import MarkerFrame, SourceURLError, open_source
 from visemespace.drivers.qtm import QTMDriver
@@ -28,7 +28,7 @@ from visemespace.drivers.qtm_codec import (
     encode_no_more_data,
     encode_xml,
 )
-from visemespace.drivers.recordings import Recording, load_recording
+from visemespace.drivers.recordings import Recording
 from visemespace.simulators.qtm import QTMSimulator
 from visemespace.simulators.replay import Faults, ReplayOptions
 
@@ -43,12 +43,9 @@ def no_leftover_threads():
 @pytest.fixture
 def jaw(animface) -> Recording:
     """300 frames of the real jaw take (cm) with a few gaps punched in."""
-    rec = load_recording(animface / "JawMoCap.csv", assume_units="cm").slice(0, 300)  # cm: see its README
-    pos = rec.positions.copy()
-    pos[40:60, 5] = np.nan  # a marker occluded for 20 frames
-    pos[100, :3] = np.nan
+    rec = jaw_with_gaps(animface)
     assert rec.units == "cm"
-    return Recording(rec.labels, pos, rec.rate, rec.units, name="jaw-gaps")
+    return rec
 
 
 def _read(driver, n: int, timeout: float = 10.0) -> list[MarkerFrame]:
