@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import zmq
 from conftest import wait_until
-from test_service import ListDriver, animface_model, animface_recording, collect, make_config, wait_subscribed
+from daemon_helpers import ListDriver, animface_model, animface_recording, collect, make_config, wait_subscribed
 
 from visemespace.daemon.client import Subscriber
 from visemespace.daemon.config import ModelConfig

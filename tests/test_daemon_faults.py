@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import free_port, wait_until
-from test_service import (
+from daemon_helpers import (
     LAYOUT,
     ListDriver,
     animface_model,

@@ -10,7 +10,7 @@ import threading
 import msgpack
 import numpy as np
 import pytest
-from test_service import ListDriver, animface_model, animface_recording, make_config
+from daemon_helpers import ListDriver, animface_model, animface_recording, make_config
 
 from visemespace.daemon.client import FapFrame, StatusMessage, Subscriber, decode
 from visemespace.daemon.listen import ListenView, bar, listen
