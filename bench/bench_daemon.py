@@ -75,10 +75,11 @@ def serve(mode: str, url: str, endpoint: str, model_path: str) -> None:
             sinks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
             for sink in sinks:  # bound, never read: the datagrams go somewhere, as to a renderer
                 sink.bind(("127.0.0.1", 0))
-            cfg = replace(cfg, zmq=replace(cfg.zmq, blendshapes=True),
-                          livelink=LiveLinkConfig(enabled=True, port=sinks[0].getsockname()[1]),
-                          vmc=VmcConfig(enabled=True, port=sinks[1].getsockname()[1], head=True),
-                          lsl=LslConfig(enabled=True, name=f"bench-{os.getpid()}", markers=True))
+            on = set(os.environ.get("BENCH_FACE_OUTPUTS", "blend,livelink,vmc,lsl").split(","))
+            cfg = replace(cfg, zmq=replace(cfg.zmq, blendshapes="blend" in on),
+                          livelink=LiveLinkConfig(enabled="livelink" in on, port=sinks[0].getsockname()[1]),
+                          vmc=VmcConfig(enabled="vmc" in on, port=sinks[1].getsockname()[1], head=True),
+                          lsl=LslConfig(enabled="lsl" in on, name=f"bench-{os.getpid()}", markers=True))
         if "BENCH_BATCH_FRAMES" in os.environ:  # for experiments: batch from this many drained frames
             from visemespace.daemon.service import worker
 

@@ -148,7 +148,10 @@ def test_animate_publish_streams_the_frames(take, tmp_path: Path) -> None:
             return bool(rc)
 
         wait_until(drain, timeout=10.0)
-        drain()
+        # the command has returned, but its last messages may still be on the way through the
+        # subscriber's I/O thread: take them until none comes for half a second
+        while sub.poll(500):
+            got.append(msgpack.unpackb(sub.recv_multipart()[1], strict_map_key=False))
     finally:
         worker.join(10.0)
         sub.close(0)
