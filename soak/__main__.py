@@ -1,9 +1,11 @@
-"""``python -m soak``: 10^6 frames from a simulated Vicon source through the daemon, at the highest lossless
-rate, with the daemon's memory and file handles watched.
+"""``python -m soak``: 10^6 frames from a simulated Vicon source through the daemon, at half the highest
+lossless rate, with the daemon's memory and file handles watched.
 
-1. Rate: the highest speed at which a short Vicon ServerPush run is lossless on this machine now (the
-   benchmark's own probe, :func:`bench.bench_daemon.push_run`, from 3000 Hz up; 1500 and 600 Hz when even
-   3000 Hz is not), unless ``--rate`` is given.
+1. Rate: half (``HEADROOM``) the highest speed at which a 2-s Vicon ServerPush run is lossless on this
+   machine now (the benchmark's own probe, :func:`bench.bench_daemon.push_run`, from 3000 Hz up; 1500 and
+   600 Hz when even 3000 Hz is not), unless ``--rate`` is given. The soak looks for leaks and losses over a
+   long run, not for speed (``bench/``): a burst rate held for 10^6 frames on a shared machine measures the
+   machine's other work.
 2. The Vicon simulator replays the bundled jaw take (looped) in ServerPush at that rate; the daemon runs in a
    child process as ``visemespace run`` would (:class:`bench.bench_daemon.Child`); this process subscribes
    to its FAP stream and counts frame numbers.
@@ -11,15 +13,21 @@ rate, with the daemon's memory and file handles watched.
    descriptors (``/proc/PID/fd``), and notes the longest capture queue the daemon's ``status`` topic
    reported in that window (a backlog the daemon worked off; Python keeps the memory it took).
 
-Reported: frames received and lost (gaps in ``seq``, split into frames the simulator never sent because it
-fell behind, frames the daemon took in but did not publish, and the rest: published but not received), RSS
-at start, after the first window and at the end, the growth from the first to the last window, and file
-handles at start and end. The run stops by itself after ``--frames`` frames or at its deadline (twice the
-run's nominal time plus a minute), whichever is
-first. Exit status 1 when the daemon lost a frame (took it in and did not publish it, or published it and
-the subscriber missed it), a frame came out of order, RSS grew by ``--max-growth`` MiB or more, or the run
-did not complete. Frames the simulator never sent (it fell behind) are reported, not counted against the
-daemon.
+Reported: frames received and the gaps in their ``seq``, split into frames the simulator never sent (they
+fell out of its ServerPush ring: the skips it recorded between the first and the last frame received) and
+the rest, lost by the daemon or after it; the frames never sent split again by the daemon socket's send
+queue at the skip (over ``READER_BEHIND`` bytes: the daemon had stopped reading, so they are the daemon's
+loss; else the simulator's writer was behind); frames the daemon took in but did not publish (its ``frames_in`` -
+``frames_out``); RSS at start, after the first window and at the end, the growth from the first to the last
+window; file handles at start, at each window and at the end. The run stops by itself after ``--frames``
+frames or at its deadline (twice the run's nominal time plus a minute), whichever is first.
+
+Exit status 1 when the run did not complete, the daemon reported no frame counts, the daemon took in a
+frame it did not publish, a gap is not one the simulator caused, the simulator skipped frames because the
+daemon did not read them, a frame came out of order, RSS grew by
+``--max-growth`` MiB or more, or the open files at both the last sample and the end are more than at the
+first sample (a leak; one file open at one sample is not). Frames the simulator never sent while the
+daemon was reading are reported, not counted against the daemon.
 """
 
 from __future__ import annotations
@@ -37,6 +45,8 @@ import zmq
 from bench.bench_daemon import MODEL, TAKE, Child, free_port, push_run
 
 SPEEDS = (50.0, 100.0, 133.0, 166.0, 200.0, 250.0, 333.0)  # x the take's 60 Hz, as the benchmark tries
+HEADROOM = 0.5  # the soak's rate as a fraction of the highest rate a 2-s run is lossless at
+READER_BEHIND = 64 << 10  # bytes queued to the daemon at a skip beyond which it had stopped reading
 SLOWER = (25.0, 10.0)  # tried in turn when even the benchmark's slowest is not lossless (a busy machine)
 
 
@@ -96,7 +106,7 @@ def soak(rec, rate: float, frames: int, window: int) -> dict:
     samples: list[dict] = []
     received = lost = backwards = 0
     queue_max, status = 0, {}
-    last = None
+    first = last = None
     t0 = time.monotonic()
     deadline = t0 + deadline_s
     try:
@@ -115,6 +125,8 @@ def soak(rec, rate: float, frames: int, window: int) -> dict:
                     lost += seq - last - 1
                 elif seq <= last:
                     backwards += 1
+            if first is None:
+                first = seq
             last = seq
             received += 1
             if received % window == 0:
@@ -128,11 +140,30 @@ def soak(rec, rate: float, frames: int, window: int) -> dict:
         ctx.term()
         counters = child.stop()
         sim.stop()
-    skipped = sim.frames_skipped  # ServerPush frames the simulator never sent: it fell behind (its ring)
+    # ServerPush frames the simulator never sent (they fell out of its ring), those between the first and the
+    # last frame received: only they can explain a gap in what the subscriber saw. The simulator's total also
+    # counts frames before the subscriber's first and after its last (the daemon stopping), which can explain
+    # none; subtracting that total from the gaps would hide as many frames lost after the daemon.
+    skips = [k for k in sim.skips if first is not None and last is not None and first < k[0] <= last]
+    in_window = sum(n for _, n, _ in skips)
+    # A skip while the daemon's socket held a send queue of more than READER_BEHIND bytes: its receive
+    # buffer was full, the daemon had stopped reading; otherwise the simulator's writer was the one behind.
+    daemon_slow = sum(n for _, n, q in skips if q > READER_BEHIND)
+    skips_complete = len(sim.skips) < (sim.skips.maxlen or 0)
+    have_counters = "frames_in" in counters and "frames_out" in counters
     in_daemon = counters.get("frames_in", 0) - counters.get("frames_out", 0)
     growth = samples[-1]["rss_mib"] - samples[0]["rss_mib"] if len(samples) >= 2 else float("nan")
+    fd_first = samples[0]["open_files"] if samples else start["open_files"]
+    fd_last = min(samples[-1]["open_files"], end["open_files"]) if samples else end["open_files"]
     return {"rate_hz": rate, "frames_asked": frames, "frames_received": received, "frames_lost": lost,
-            "lost_by_source": skipped, "lost_in_daemon": in_daemon, "lost_after_daemon": max(lost - skipped, 0),
+            "first_seq": first, "last_seq": last, "never_sent": in_window,
+            "never_sent_simulator_behind": in_window - daemon_slow,
+            "skipped_by_source_whole_run": sim.frames_skipped, "skips_complete": skips_complete,
+            "never_sent_daemon_not_reading": daemon_slow,
+            "largest_send_queue_at_a_skip": max((q for _, _, q in skips), default=0),
+            "daemon_counters_complete": have_counters,
+            "lost_in_daemon": in_daemon, "gaps_not_skips": lost - in_window,
+            "open_files_growth": fd_last - fd_first,
             "frames_backwards": backwards, "seconds": elapsed, "delivered_per_s": received / elapsed,
             "deadline_s": deadline_s, "complete": received >= frames, "start": start, "end": end,
             "rss_growth_first_to_last_window_mib": growth, "window": window, "samples": samples,
@@ -151,7 +182,11 @@ def main(argv: list[str]) -> int:
     from visemespace.drivers.recordings import load_recording
 
     rec = load_recording(TAKE)
-    rate = a.rate or probe_rate(rec)
+    rate = a.rate
+    if not rate:
+        best = probe_rate(rec)
+        rate = HEADROOM * best
+        print(f"  highest lossless rate {best:g} Hz over 2 s; the soak runs at {HEADROOM:g} x that", flush=True)
     if not rate:
         print(f"soak: no lossless rate found (even {60 * SLOWER[-1]:g} Hz lost frames)", file=sys.stderr)
         return 1
@@ -162,19 +197,36 @@ def main(argv: list[str]) -> int:
         print(f"  {s['frames']:>8} frames {s['seconds']:7.1f} s  RSS {s['rss_mib']:7.1f} MiB  "
               f"open files {s['open_files']}  longest capture queue {s['queue_max']}")  # fmt: skip
     print(f"  received {r['frames_received']} of {r['frames_asked']} in {r['seconds']:.1f} s "
-          f"({r['delivered_per_s']:.0f}/s), lost {r['frames_lost']} (never sent by the simulator "
-          f"{r['lost_by_source']}, received but not published by the daemon {r['lost_in_daemon']}, published but "
-          f"not received {r['lost_after_daemon']}), out of order {r['frames_backwards']}")
+          f"({r['delivered_per_s']:.0f}/s), gaps {r['frames_lost']} between seq {r['first_seq']} and "
+          f"{r['last_seq']}: never sent by the simulator {r['never_sent']}, other gaps (lost by the daemon or after "
+          f"it) {r['gaps_not_skips']}; out of order {r['frames_backwards']}")
+    print(f"  daemon: received but not published {r['lost_in_daemon']} (frames_in - frames_out over its whole run); "
+          f"simulator: {r['skipped_by_source_whole_run']} frames skipped over its whole run")
+    print(f"  of the {r['never_sent']} never sent, {r['never_sent_daemon_not_reading']} while the daemon was not "
+          f"reading its socket (over {READER_BEHIND >> 10} KiB queued to it; the largest queue at a skip "
+          f"{r['largest_send_queue_at_a_skip'] >> 10} KiB), {r['never_sent_simulator_behind']} while the simulator's "
+          "writer was behind")
     print(f"  RSS start {r['start']['rss_mib']:.1f} MiB, end {r['end']['rss_mib']:.1f} MiB, growth from the first "
           f"to the last {a.window} frames {r['rss_growth_first_to_last_window_mib']:+.2f} MiB")
-    print(f"  open files start {r['start']['open_files']}, end {r['end']['open_files']}; "
-          f"daemon counters {r['daemon_counters']}")
-    bad = (not r["complete"] or r["lost_in_daemon"] or r["lost_after_daemon"] or r["frames_backwards"]
-           or not r["rss_growth_first_to_last_window_mib"] < a.max_growth)  # fmt: skip
-    if r["lost_by_source"]:
-        print(f"  note: the simulator did not sustain {rate:g} Hz ({r['lost_by_source']} frames never sent): the "
+    print(f"  open files start {r['start']['open_files']}, end {r['end']['open_files']}, growth from the first "
+          f"sample to the last two {r['open_files_growth']:+d}; daemon counters {r['daemon_counters']}")
+    reasons = [why for why, failed in (
+        ("incomplete run", not r["complete"]),
+        ("no frame counts from the daemon", not r["daemon_counters_complete"]),
+        ("frames the daemon received and did not publish", r["lost_in_daemon"]),
+        ("gaps the simulator did not cause", r["gaps_not_skips"]),
+        ("frames the daemon did not read in time (its socket backed up)", r["never_sent_daemon_not_reading"]),
+        ("more skips than the simulator remembers", not r["skips_complete"]),
+        ("frames out of order", r["frames_backwards"]),
+        (f"RSS growth not under {a.max_growth:g} MiB", not r["rss_growth_first_to_last_window_mib"] < a.max_growth),
+        ("open files grew", r["open_files_growth"] > 0),
+    ) if failed]  # fmt: skip
+    bad = bool(reasons)
+    if r["never_sent_simulator_behind"]:
+        print(f"  note: the simulator did not sustain {rate:g} Hz ({r['never_sent_simulator_behind']} frames never "
+              "sent while the daemon was reading): the "
               "machine was busier than during the probe; those frames never reached the daemon")
-    print("soak: " + ("FAILED" if bad else "passed"))
+    print("soak: " + (f"FAILED: {'; '.join(reasons)}" if bad else "passed"))
     return 1 if bad else 0
 
 

@@ -23,7 +23,10 @@ Threads: one accepting, one replaying (encodes each frame once, with the pre-bui
 client's socket, which ``stop`` shuts down to wake them). ServerPush is lossless for a client that keeps
 up on average: the last ``max(RING, rate * RING_SECONDS)`` frames are kept, and a writer that wakes up
 behind sends its next frames (up to ``PUSH_BATCH``) in one ``sendall``; frames that fell out of the ring
-are counted in ``frames_skipped``. Sockets use TCP_NODELAY.
+are counted in ``frames_skipped``, and each skip in ``skips`` with the bytes then waiting in the socket's
+send queue (``SIOCOUTQ``, sent but not acknowledged): many when the client's receive buffer was full (it
+did not read, and the writer blocked in ``sendall``), next to none when the writer itself was behind (not
+scheduled). Sockets use TCP_NODELAY.
 """
 
 from __future__ import annotations
@@ -84,7 +87,19 @@ SERVER_ENUMS = frozenset({1, 2, 5, 6, 7, 23, 26, 29, 37, 39, 40, 42, 100004})
 RING = 512  # fewest frames kept for a ServerPush client that fell behind ...
 RING_SECONDS = 0.25  # ... or this much of the stream, whichever is more
 PUSH_BATCH = 64  # most frames one sendall carries to a ServerPush client that is behind
+SKIPS_KEPT = 100_000  # skips remembered (``skips``), so a long run can tell which frames were never sent
 FrameSource = Callable[[threading.Event], Iterable[Any]]
+
+
+def _unsent(sock: socket.socket) -> int:
+    """Bytes in ``sock``'s send queue, not yet acknowledged by the peer (Linux ``SIOCOUTQ``); -1 elsewhere."""
+    try:
+        import fcntl
+        import termios
+
+        return int(struct.unpack("i", fcntl.ioctl(sock.fileno(), termios.TIOCOUTQ, b"\0\0\0\0"))[0])
+    except (ImportError, OSError, AttributeError):
+        return -1
 
 
 def split_subjects(labels: tuple[str, ...], default: str) -> list[tuple[str, list[int], list[str]]]:
@@ -219,6 +234,9 @@ class ViconSimulator(Simulator):
         self.disconnects = 0
         self.statics_sent = 0  # frame packets that carried the statics
         self.frames_skipped = 0  # ServerPush frames a slow client missed (fell out of the ring)
+        #: each skip as (seq of the first frame sent after it, frames skipped, bytes in the client socket's
+        #: send queue then, -1 when unknown), the last SKIPS_KEPT of them
+        self.skips: deque[tuple[int, int, int]] = deque(maxlen=SKIPS_KEPT)
 
     @property
     def rate(self) -> float:
@@ -445,6 +463,7 @@ class ViconSimulator(Simulator):
         start = client.last_index + 1
         if start < oldest:
             self.frames_skipped += oldest - start
+            self.skips.append((self._ring[0].seq, oldest - start, _unsent(client.sock)))
             start = oldest
         stop = min(frame.index + 1, start + PUSH_BATCH)
         return [self._ring[i - oldest] for i in range(start, stop)]
