@@ -326,7 +326,8 @@ def read_journal(path: str | Path) -> Recording:
     Labels are the union of every header's labels in order of first appearance; a frame holds NaN for
     markers outside its own label set and for markers it marked invalid. ``frame_numbers`` are the
     source's frame numbers, ``times`` the device timestamps from the first frame when every frame has one,
-    else the receive times. ``rate`` is the header's, else the median frame interval's inverse.
+    else the receive times (a frame whose receive time is NaN or infinite is then dropped, with a warning).
+    ``rate`` is the header's, else the median frame interval's inverse.
     """
     p = Path(path)
     warnings: list[str] = []
@@ -367,6 +368,17 @@ def read_journal(path: str | Path) -> Recording:
     if len(units_set) > 1:
         raise RecordingError(f"{p}: blocks in different units ({', '.join(sorted(units_set))})")
     units = units_set.pop()
+    if not np.isfinite(t_source).all():
+        # the receive times are the time base: a record whose own is not a number (a damaged file: the
+        # writer stamps every frame with the clock) is dropped and counted, not passed on as NaN times
+        bad = ~np.isfinite(t_recv)
+        if bad.any():
+            keep = ~bad
+            warnings.append(f"{p.name}: {int(bad.sum())} frame(s) whose receive time is not a finite number "
+                            f"dropped (the first at frame record {int(np.flatnonzero(bad)[0])})")
+            positions, seq, t_source, t_recv = positions[keep], seq[keep], t_source[keep], t_recv[keep]
+            if not len(seq):
+                raise RecordingError(f"{p}: no frame of the journal has a finite receive time")
     times = t_source - t_source[0] if np.isfinite(t_source).all() else t_recv - t_recv[0]
     rate = next((float(b.meta["rate"]) for b in blocks if b.meta.get("rate")), 0.0)
     if not rate > 0:

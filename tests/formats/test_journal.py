@@ -283,3 +283,30 @@ def test_label_sets_that_widen_every_frame_beyond_the_file_are_refused(tmp_path:
     assert path.stat().st_size < 64 << 20
     with pytest.raises(RecordingError, match="would take .* MiB as one recording"):
         read_journal(path)
+
+
+def test_frames_whose_receive_time_is_not_a_number_are_dropped_with_a_warning(tmp_path: Path) -> None:
+    """Found by `make fuzz` (a RuntimeWarning, no escape): a damaged t_recv in a journal without device
+    times gave a Recording with NaN times (every later time minus an infinite first one). Now that frame is
+    dropped and counted in a warning; a journal with no finite receive time at all is a RecordingError."""
+    path = tmp_path / "t.vsj"
+    pos = np.arange(12, dtype=float).reshape(4, 3)
+    with JournalWriter(path) as w:
+        for i in range(5):
+            w.append(MarkerFrame(i, None, 50.0 + 0.01 * i, LABELS, pos, np.ones(4, bool)))
+    data = bytearray(path.read_bytes())
+    first = data.index(b"VSJF")
+    size = frame_record_size(len(LABELS))
+    for k, value in ((0, np.inf), (3, np.nan)):  # t_recv is at byte 24 of a frame record
+        struct.pack_into("<d", data, first + k * size + 24, value)
+    path.write_bytes(bytes(data))
+    rec = read_journal(path)
+    assert np.isfinite(rec.times).all()
+    assert list(rec.frame_numbers) == [1, 2, 4]
+    np.testing.assert_allclose(rec.times, [0.0, 0.01, 0.03], atol=1e-9)
+    assert any("2 frame(s) whose receive time is not a finite number dropped" in w for w in rec.warnings)
+    for k in (1, 2, 4):
+        struct.pack_into("<d", data, first + k * size + 24, np.nan)
+    path.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match="no frame of the journal has a finite receive time"):
+        read_journal(path)
