@@ -11,7 +11,9 @@ lossless rate, with the daemon's memory and file handles watched.
    to its FAP stream and counts frame numbers.
 3. Every ``--window`` frames it samples the child's RSS (``/proc/PID/status`` VmRSS) and open file
    descriptors (``/proc/PID/fd``), and notes the longest capture queue the daemon's ``status`` topic
-   reported in that window (a backlog the daemon worked off; Python keeps the memory it took).
+   reported in that window (a backlog the daemon worked off; Python keeps the memory it took), and the time
+   the daemon's threads spent runnable but waiting for a CPU (``/proc/PID/task/*/schedstat``, summed over
+   threads): the share of a stall that was the machine's other work.
 
 Reported: frames received and the gaps in their ``seq``, split into frames the simulator never sent (they
 fell out of its ServerPush ring: the skips it recorded between the first and the last frame received) and
@@ -57,6 +59,18 @@ def rss_mib(pid: int) -> float:
     return float("nan")
 
 
+def runqueue_wait_s(pid: int) -> float:
+    """Seconds the threads of ``pid`` have spent runnable but waiting for a CPU (``/proc/PID/task/*/schedstat``,
+    second field): how much the machine's other work kept the daemon from running. NaN without schedstat."""
+    total = 0
+    try:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            total += int((task / "schedstat").read_text().split()[1])
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+    return total / 1e9
+
+
 def open_files(pid: int) -> int:
     return len(os.listdir(f"/proc/{pid}/fd"))
 
@@ -94,7 +108,7 @@ def soak(rec, rate: float, frames: int, window: int) -> dict:
         sim.stop()
         raise
     pid = child.proc.pid
-    start = {"rss_mib": rss_mib(pid), "open_files": open_files(pid)}
+    start = {"rss_mib": rss_mib(pid), "open_files": open_files(pid), "runqueue_wait_s": runqueue_wait_s(pid)}
     ctx = zmq.Context()
     sub = ctx.socket(zmq.SUB)
     sub.setsockopt(zmq.LINGER, 0)
@@ -131,10 +145,11 @@ def soak(rec, rate: float, frames: int, window: int) -> dict:
             received += 1
             if received % window == 0:
                 samples.append({"frames": received, "seconds": time.monotonic() - t0, "rss_mib": rss_mib(pid),
-                                "open_files": open_files(pid), "queue_max": queue_max})  # fmt: skip
+                                "open_files": open_files(pid), "queue_max": queue_max,
+                                "runqueue_wait_s": runqueue_wait_s(pid)})  # fmt: skip
                 queue_max = 0
         elapsed = time.monotonic() - t0
-        end = {"rss_mib": rss_mib(pid), "open_files": open_files(pid)}
+        end = {"rss_mib": rss_mib(pid), "open_files": open_files(pid), "runqueue_wait_s": runqueue_wait_s(pid)}
     finally:
         sub.close(0)
         ctx.term()
@@ -195,7 +210,8 @@ def main(argv: list[str]) -> int:
     Path(a.out).write_text(json.dumps(r, indent=1))
     for s in r["samples"]:
         print(f"  {s['frames']:>8} frames {s['seconds']:7.1f} s  RSS {s['rss_mib']:7.1f} MiB  "
-              f"open files {s['open_files']}  longest capture queue {s['queue_max']}")  # fmt: skip
+              f"open files {s['open_files']}  longest capture queue {s['queue_max']}  "
+              f"daemon waited for a CPU {s['runqueue_wait_s'] - r['start']['runqueue_wait_s']:.1f} s")  # fmt: skip
     print(f"  received {r['frames_received']} of {r['frames_asked']} in {r['seconds']:.1f} s "
           f"({r['delivered_per_s']:.0f}/s), gaps {r['frames_lost']} between seq {r['first_seq']} and "
           f"{r['last_seq']}: never sent by the simulator {r['never_sent']}, other gaps (lost by the daemon or after "
