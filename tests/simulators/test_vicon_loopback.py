@@ -475,3 +475,49 @@ def test_a_restarted_server_numbering_from_low_again_is_one_restart(caplog: pyte
     finally:
         driver.close()
         sim.stop()
+
+
+def test_push_skips_are_recorded_with_the_send_queue_and_explain_every_gap(
+    sim_factory: Callable[..., ViconSimulator],
+) -> None:
+    """A ServerPush client that stops reading for 3 s: the simulator's writer blocks, frames fall out of its
+    ring, and each skip is recorded with the bytes then queued to that client (megabytes: the client was not
+    reading). The gaps the client sees between its first and last frame are exactly the skips recorded in
+    that span (``make soak`` tells the daemon's losses from the simulator's by this)."""
+    from visemespace.drivers.vicon.stream import ViconStream
+    from visemespace.drivers.vicon.wire import PacketReader
+
+    labels = tuple(f"M{i}" for i in range(41))
+    rec = make_recording(labels, n=600)
+    sim = sim_factory(rec, options=ReplayOptions(speed=30.0, loop=True))  # 3000 frames/s, ~1.5 KiB each
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 16)  # this side buffers little
+    sock.settimeout(10.0)
+    sock.connect(("127.0.0.1", sim.port))
+    try:
+        reader, stream, seqs = PacketReader(), ViconStream(None), []
+
+        def take(seconds: float) -> None:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                data = sock.recv(1 << 16)
+                assert data, "the simulator closed the connection"
+                for body in reader.data_received(data):
+                    frame = stream.handle(body, 0.0)[0]
+                    if frame is not None:
+                        seqs.append(frame.seq)
+
+        sock.sendall(encode_packet([(OBJECT_ENUMS, encode_object_enums(frozenset({1, 2, 5, 6, 7, 23, 26}))),
+                                    (REQUEST_FRAME, encode_request_frame(True))]))  # fmt: skip
+        take(0.5)
+        time.sleep(3.0)  # not reading: 9000 frames, more than the socket buffers and the 0.25-s ring hold
+        take(1.5)
+    finally:
+        sock.close()
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    first, last = seqs[0], seqs[-1]
+    gaps = last - first + 1 - len(seqs)
+    in_span = [(s, n, q) for s, n, q in sim.skips if first < s <= last]
+    assert gaps > 0 and sum(n for _, n, _ in in_span) == gaps
+    assert max(q for _, _, q in in_span) > 1 << 20  # a skip while megabytes waited for the client
+    assert sum(n for _, n, _ in sim.skips) == sim.frames_skipped
