@@ -5,9 +5,10 @@
 ``drivers.SCHEMES`` does for sources. Every output class follows :class:`Publisher`. A new output (Live
 Link, VMC, LSL ...) is one module here, one entry in :data:`OUTPUTS` and one config section.
 
-The daemon's worker thread opens the enabled outputs with :func:`open_publishers` and loops over them for
-every frame itself; :class:`Publishers` bundles the same list behind one call for the other senders (the
-speech animator, the CLI).
+Every sender calls its outputs through one :class:`~.guard.OutputGuard`, so an output that raises is
+closed and disabled while the others go on: the daemon's worker thread opens the enabled outputs with
+:func:`open_publishers` and hands them to a guard; :class:`Publishers` bundles the same (and the face
+stage) behind one call per frame for the other senders (the speech animator, the CLI).
 
 Thread safety: an output is created, used and closed by one thread (the one that uses its socket).
 """
@@ -26,12 +27,13 @@ import zmq
 from ..config import PUBLISH_SECTIONS, Config
 from ..core.model import Model
 from .face import Face, FaceStage
+from .guard import Call, Disabled, OutputGuard
 from .zmq import PublishError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["OUTPUTS", "Face", "FaceStage", "PublishError", "Publisher", "Publishers", "open_publishers",
-           "publisher_class"]
+__all__ = ["OUTPUTS", "Call", "Disabled", "Face", "FaceStage", "OutputGuard", "PublishError", "Publisher",
+           "Publishers", "open_publishers", "publisher_class"]
 
 #: output name -> (module name inside this package, class name); the order is the send order
 OUTPUTS: dict[str, tuple[str, str]] = {
@@ -51,7 +53,9 @@ class Publisher(Protocol):
     (or last given to ``set_numbers``), and the frame's :class:`~.face.Face` (ARKit blendshapes, head
     rotation, raw markers) when the config has a face output on (see :class:`~.face.FaceStage`). An output
     that stamps its own publish time (ZeroMQ: ``t_pub`` in the message) returns it; the others return None
-    and the caller uses its own clock. Send errors are counted in ``stats``, never raised.
+    and the caller uses its own clock. Send errors it retries are counted in ``stats``, never raised; an
+    error it cannot go on after (a full disk, a closed socket) raises, and the sender's
+    :class:`~.guard.OutputGuard` disables this output.
     """
 
     @classmethod
@@ -142,6 +146,10 @@ def close_all(publishers: Any) -> None:
 class Publishers:
     """Every output the config enables, behind one call per frame (for senders other than the worker).
 
+    The outputs are called through an :class:`~.guard.OutputGuard`: one that raises is closed and
+    disabled, the others get every frame; :attr:`disabled` says which failed and why (the CLI commands
+    report it at the end), and :attr:`alive` turns False when none is left.
+
     Args:
         config: the config (its ``[publish.*]`` sections).
         numbers: the FAP numbers the model computes (ascending).
@@ -164,39 +172,44 @@ class Publishers:
                 raise ValueError("the blendshape outputs (Live Link, VMC, LSL, ZeroMQ blendshapes) need the model")
             self.face = FaceStage(model, config)
         labels = model.labels if model is not None else ()
-        self.outputs = open_publishers(config, numbers, fps=fps, context=context, labels=labels)
-        self._list = list(self.outputs.values())
+        opened = open_publishers(config, numbers, fps=fps, context=context, labels=labels)
+        zmq_pub = opened.get("zmq")
+        #: the bound ZeroMQ endpoint (None when ZeroMQ is off)
+        self.endpoint: str | None = getattr(zmq_pub, "endpoint", None) if zmq_pub is not None else None
+        self.guard = OutputGuard(opened)
 
     @property
-    def endpoint(self) -> str | None:
-        """The bound ZeroMQ endpoint (None when ZeroMQ is off)."""
-        zmq_pub = self.outputs.get("zmq")
-        return getattr(zmq_pub, "endpoint", None) if zmq_pub is not None else None
+    def outputs(self) -> dict[str, Publisher]:
+        """The live outputs by name."""
+        return self.guard.outputs
+
+    @property
+    def disabled(self) -> dict[str, Disabled]:
+        """The outputs that raised and were disabled, by name."""
+        return self.guard.disabled
+
+    @property
+    def alive(self) -> bool:
+        """Whether any output is still live (False: every one was disabled, or they are closed)."""
+        return len(self.guard) > 0
 
     def set_numbers(self, numbers: Sequence[int]) -> None:
-        for p in self._list:
-            p.set_numbers(numbers)
+        self.guard.set_numbers(numbers)
 
     def frame(self, seq: int, t_source: float | None, t_recv: float, faps: np.ndarray, pcs: np.ndarray,
               head: str, filled: Sequence[str], residual_mm: float, clamped: int = 0) -> float:
-        """Send one frame everywhere; returns ``t_pub`` (the ZeroMQ send time, else now)."""
-        t_pub = None
+        """Send one frame to every live output; returns ``t_pub`` (the ZeroMQ send time, else now)."""
         face = self.face.frame(pcs, None, None) if self.face is not None else None
-        for p in self._list:
-            t = p.frame(seq, t_source, t_recv, faps, pcs, head, filled, residual_mm, face, clamped)
-            if t_pub is None:
-                t_pub = t
+        t_pub = self.guard.frame(seq, t_source, t_recv, faps, pcs, head, filled, residual_mm, face, clamped)
         return time.time() if t_pub is None else t_pub
 
     def status(self, status: Mapping[str, Any]) -> None:
-        for p in self._list:
-            p.status(status)
+        self.guard.status(status)
 
     def stats(self) -> dict[str, int]:
-        out: dict[str, int] = {}
-        for p in self._list:
-            out.update(p.stats())
-        return out
+        """Every output's counters (a disabled one's as they were when it failed)."""
+        return self.guard.stats()
 
     def close(self) -> None:
-        close_all(self._list)
+        """Close the live outputs (idempotent); one that fails to close shows in :attr:`disabled`."""
+        self.guard.close()

@@ -2,27 +2,27 @@
 
 One frame's path through here: :meth:`Worker.run` drains the :class:`~.capture.FrameQueue`,
 :class:`~.labelmap.LabelMap` puts its positions in the model's order and units, :meth:`Pipeline.process`
-turns them into FAPs, and the worker hands the result to each open output in turn (it loops over the
-publishers itself). When it drained more than one frame (they backed up), it runs them through
+turns them into FAPs, and the worker hands the result to its :class:`~..publish.OutputGuard`, which calls
+each live output in turn. When it drained more than one frame (they backed up), it runs them through
 :meth:`Pipeline.process_batch` instead, which gives every frame the same numbers as ``process`` (bit for
 bit) at a fraction of the cost per frame, and each output gets them through its ``frames``.
 
 Between frames it applies what the control thread asked for (:class:`Swaps`: a reloaded model, a
 re-taken neutral face) and, about once a second, publishes the status map.
 
-An output that raises (a full disk, a file size limit, a closed socket) is closed and disabled, its
-error kept in :attr:`Worker.output_errors` (the status map's ``outputs`` and ``degraded``); the frame
-goes on to the other outputs, and capture is never affected. An output that fails without raising
-(OSC to a host that refuses datagrams: counted, retried) says so in its optional ``error`` attribute.
+An output that raises (a full disk, a file size limit, a closed socket) is closed and disabled by the
+guard, its error kept for :meth:`Worker.output_state` (the status map's ``outputs`` and ``degraded``);
+the frame goes on to the other outputs, and capture is never affected. An output that fails without
+raising (OSC to a host that refuses datagrams: counted, retried) says so in its optional ``error``
+attribute.
 
 Thread safety: :meth:`Worker.run` runs in one thread; :class:`Swaps` is the only thing other threads
-touch, and ``model``, ``labelmap``, ``publish_stats``, ``outputs`` and ``output_errors`` are replaced
-whole (read-only elsewhere).
+touch, and ``model``, ``labelmap``, ``publish_stats`` and ``guard`` (whose ``outputs`` and ``disabled``
+are replaced whole too) are replaced whole (read-only elsewhere).
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import threading
 import time
@@ -37,7 +37,7 @@ from ...drivers.logthrottle import LogThrottle
 from ..config import Config
 from ..core.model import Model, model_units_to_mm
 from ..core.pipeline import HeadState, Pipeline
-from ..publish import FaceStage, Publisher, close_all, open_publishers
+from ..publish import FaceStage, OutputGuard, Publisher, open_publishers
 from .capture import FrameQueue
 from .labelmap import LabelMap
 from .neutral import NeutralRequest
@@ -156,11 +156,8 @@ class Worker:
         self.swaps = Swaps()
         self.labelmap = LabelMap(model.labels, model.units, source_units)
         self.publish_stats: dict[str, int] = {}
-        #: the open outputs by name / the disabled ones' errors by name (each replaced whole)
-        self.outputs: dict[str, Publisher] = {}
-        self.output_errors: dict[str, str] = {}
-        self._failed: list[Publisher] = []
-        self._frozen_stats: dict[str, int] = {}  # the last counters of disabled outputs
+        #: the outputs, live and disabled (none until :meth:`main` opens them)
+        self.guard = OutputGuard({})
         self.endpoints: dict[str, str] = {}
         self.failure: str | None = None
         #: frames that went through Pipeline.process_batch (drained with others), of counters.frames_out
@@ -182,50 +179,34 @@ class Worker:
         endpoint = getattr(pubs.get("zmq"), "endpoint", None)
         if endpoint:
             self.endpoints["zmq"] = endpoint
-        self.outputs = dict(pubs)
+        guard = self.guard = OutputGuard(pubs)
         ready.set()
-        live = list(pubs.values())
         try:
-            self.run(live, face)
+            self.run(guard, face)
         except BaseException as exc:  # reported, then the service stops (run exits non-zero)
             log.exception("worker thread failed")
             self.failure = f"worker thread failed: {exc!r}"
             self.stop.set()
         finally:
-            close_all(live)
+            guard.close()
 
-    # -- outputs that fail ----------------------------------------------------------------------------
-    def output_failed(self, pub: Publisher, exc: BaseException) -> None:
-        """``pub`` raised: disable it (taken out of the loop by :meth:`prune` after this frame)."""
-        name = next((n for n, p in self.outputs.items() if p is pub), type(pub).__name__)
-        if name in self.output_errors:
-            return
-        error = f"{type(exc).__name__}: {exc}"
-        with contextlib.suppress(Exception):  # (its counters are gone with it)
-            self._frozen_stats.update(pub.stats())
-        self.output_errors = {**self.output_errors, name: error}
-        self.outputs = {n: p for n, p in self.outputs.items() if p is not pub}
-        self._failed.append(pub)
-        log.error("output %s failed and is disabled (capture and the other outputs go on): %s", name, error)
+    # -- the outputs' state (read by the control thread) --------------------------------------------------
+    @property
+    def outputs(self) -> dict[str, Publisher]:
+        """The live outputs by name."""
+        return self.guard.outputs
 
-    def prune(self, pubs: list[Publisher]) -> None:
-        """Take the outputs that failed out of ``pubs`` (in place) and close them."""
-        failed, self._failed = self._failed, []
-        pubs[:] = [p for p in pubs if all(p is not f for f in failed)]
-        close_all(failed)
+    @property
+    def output_errors(self) -> dict[str, str]:
+        """The disabled outputs' errors by name."""
+        return {name: d.error for name, d in self.guard.disabled.items()}
 
     def output_state(self) -> dict[str, dict[str, Any]]:
         """Each configured output: ``state`` ok / failing (its sends fail, it keeps trying) / disabled."""
-        out: dict[str, dict[str, Any]] = {}
-        for name, p in self.outputs.items():
-            error = str(getattr(p, "error", "") or "")
-            out[name] = {"state": "failing" if error else "ok", "error": error or None}
-        for name, error in self.output_errors.items():
-            out[name] = {"state": "disabled", "error": error}
-        return out
+        return self.guard.state()
 
-    def run(self, pubs: list[Publisher], face_stage: FaceStage | None = None) -> None:
-        """Until stopped and drained: frames through the pipeline to ``pubs``, swaps, status.
+    def run(self, outputs: OutputGuard, face_stage: FaceStage | None = None) -> None:
+        """Until stopped and drained: frames through the pipeline to ``outputs``, swaps, status.
 
         With ``face_stage`` (a face output is on), each frame's :class:`~..publish.Face` (blendshapes,
         head rotation, raw markers) is built once and handed to every output.
@@ -243,9 +224,10 @@ class Worker:
         frames_q = self.queue
         swaps = self.swaps
         process = pipeline.process
+        send = outputs.frame
         while True:
             frames = frames_q.get_all(0.1)
-            if len(frames) >= BATCH_FRAMES and self.run_batch(frames, pipeline, labelmap, pubs, mm, last_t,
+            if len(frames) >= BATCH_FRAMES and self.run_batch(frames, pipeline, labelmap, outputs, mm, last_t,
                                                               face_stage):
                 last_t = frame_time(frames[-1])
                 frames = []
@@ -270,18 +252,8 @@ class Worker:
                         self._errors_log.log(logging.ERROR, "pipeline failed on frame %d (%d failure(s)): %s",
                                              frame.seq, c.errors, exc)
                     continue
-                t_pub = None
-                for p in pubs:
-                    try:
-                        t_p = p.frame(frame.seq, frame.t_source, frame.t_recv, res.faps, res.pcs, res.head,
-                                      res.filled, res.residual * mm, face, res.clamped)
-                    except Exception as exc:
-                        self.output_failed(p, exc)
-                        continue
-                    if t_pub is None:
-                        t_pub = t_p
-                if self._failed:
-                    self.prune(pubs)
+                t_pub = send(frame.seq, frame.t_source, frame.t_recv, res.faps, res.pcs, res.head, res.filled,
+                             res.residual * mm, face, res.clamped)
                 n_out = c.frames_out
                 lat[n_out & mask] = (time.time() if t_pub is None else t_pub) - frame.t_recv
                 c.frames_out = n_out + 1
@@ -308,45 +280,28 @@ class Worker:
                     except ValueError as exc:  # e.g. a tuned shape the new model cannot measure
                         log.error("blendshape outputs stopped: %s", exc)
                         face_stage = None
-                for p in pubs:
-                    try:
-                        p.set_numbers(model.fap_map.numbers)
-                    except Exception as exc:
-                        self.output_failed(p, exc)
-                self.prune(pubs)
+                outputs.set_numbers(model.fap_map.numbers)
                 self.model = model
             now = time.monotonic()
             if now >= next_status:
                 next_status = now + STATUS_INTERVAL
-                self.send_status(pubs)
+                self.send_status(outputs)
             self.notifier.watchdog(now)
             if self.stop.is_set() and self.capture_done.is_set() and not len(frames_q):
                 break
 
-    def send_status(self, pubs: list[Publisher]) -> None:
+    def send_status(self, outputs: OutputGuard) -> None:
         """The once-a-second status: to every output and to sd_notify."""
-        stats: dict[str, int] = dict(self._frozen_stats)
-        for p in pubs:
-            try:
-                stats.update(p.stats())
-            except Exception as exc:
-                self.output_failed(p, exc)
-        self.prune(pubs)
-        self.publish_stats = stats
+        self.publish_stats = outputs.stats()
         status = self.status(self, True)
-        for p in pubs:
-            try:
-                p.status(status)
-            except Exception as exc:
-                self.output_failed(p, exc)
-        self.prune(pubs)
+        outputs.status(status)
         degraded = status.get("degraded") or {}
         self.notifier.status(f"{status['rate_in']:.0f} frames/s in, {status['frames_out']} out, "
                              f"source {status['source']['state']}"
                              + (f"; degraded: {', '.join(degraded)}" if degraded else ""))
 
     def run_batch(self, frames: list[MarkerFrame], pipeline: Pipeline, labelmap: LabelMap,
-                  pubs: list[Publisher], mm: float, last_t: float, face_stage: FaceStage | None = None) -> bool:
+                  outputs: OutputGuard, mm: float, last_t: float, face_stage: FaceStage | None = None) -> bool:
         """Frames that backed up, through :meth:`Pipeline.process_batch` (the same numbers as one by one).
 
         Returns False, having changed nothing, when the batch must go frame by frame instead: a source
@@ -378,18 +333,8 @@ class Worker:
         t_sources = [f.t_source for f in frames]
         t_recvs = [f.t_recv for f in frames]
         residual = (res.residual * mm).tolist()
-        t_pubs = None
-        for p in pubs:
-            try:
-                t_p = p.frames(seqs, t_sources, t_recvs, res.faps, res.pcs, res.head, res.filled, residual, face,
-                               res.clamped.tolist())
-            except Exception as exc:
-                self.output_failed(p, exc)
-                continue
-            if t_pubs is None:
-                t_pubs = t_p
-        if self._failed:
-            self.prune(pubs)
+        t_pubs = outputs.frames(seqs, t_sources, t_recvs, res.faps, res.pcs, res.head, res.filled, residual, face,
+                                res.clamped.tolist())
         if t_pubs is None:
             t_pubs = [time.time()] * nb
         self._count_batch(res.head, res.filled, t_pubs, t_recvs)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import re
 import resource
 import socket
 import subprocess
@@ -360,7 +361,9 @@ path = "{out}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     first = subprocess.run(cmd, capture_output=True, text=True, timeout=120, preexec_fn=cap, env=env)
     assert first.returncode == 0, first.stderr[-2000:]
-    assert "output fap failed and is disabled" in first.stderr
+    assert re.search(r"output fap failed (on frame \d+|on the batch from frame \d+|in status) and is disabled "
+                     r"\(the other outputs go on\): OSError: \[Errno 27\] File too large", first.stderr), \
+        first.stderr[-2000:]
     size = out.stat().st_size
     assert 0 < size <= limit
     second = subprocess.run(cmd[:-2] + ["--seconds", "1"], capture_output=True, text=True, timeout=120, env=env)
