@@ -82,7 +82,8 @@ class OutputGuard:
     """
 
     def __init__(self, outputs: Mapping[str, Publisher]) -> None:
-        #: the live outputs by name (replaced whole)
+        #: the outputs not disabled, by name: the live ones (after :meth:`close`: the ones that closed
+        #: cleanly); replaced whole
         self.outputs: dict[str, Publisher] = dict(outputs)
         #: the disabled outputs by name (replaced whole)
         self.disabled: dict[str, Disabled] = {}

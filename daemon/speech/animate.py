@@ -285,8 +285,10 @@ def publish(anim: Animation, publishers: Any, *, stop: threading.Event | None = 
     """Send the frames through ``publishers`` (:class:`visemespace.daemon.publish.Publishers`) in real time.
 
     Frame ``i`` goes out at ``t0 + (times[i] − times[0]) / speed`` on ``clock`` (absolute schedule, no
-    drift); ``seq`` is the frame index, ``t_source`` the seconds since the first frame. Returns the number
-    of frames sent (fewer if stopped).
+    drift); ``seq`` is the frame index, ``t_source`` the seconds since the first frame. An output that
+    raises is disabled by ``publishers`` and the others get every frame; when none is left
+    (``publishers.alive`` False) the animation stops there. Returns the number of frames sent (fewer if
+    stopped or no output is left).
     """
     stop = stop or threading.Event()
     start = clock() if t0 is None else t0
@@ -301,6 +303,8 @@ def publish(anim: Animation, publishers: Any, *, stop: threading.Event | None = 
             break
         publishers.frame(i, since, time.time(), anim.faps[i], anim.pcs[i], HEAD_SYNTHETIC,
                          (), 0.0)
+        if not publishers.alive:  # every output raised (this frame reached none): nothing left to send to
+            break
         sent += 1
         if progress is not None:
             progress(sent, anim.n_frames)

@@ -340,7 +340,9 @@ def run_live(model: Any, url: str, publishers: Any, *, rate: float = 25.0, metho
              on_ready: Callable[[PhonemeReceiver], None] | None = None) -> int:
     """Receive phonemes on ``url``, publish a frame every 1/``rate`` s until ``stop`` or Ctrl-C; frames sent.
 
-    The receiver thread only queues events; this thread renders and publishes (it owns the publishers).
+    The receiver thread only queues events; this thread renders and publishes (it owns the publishers,
+    a :class:`~visemespace.daemon.publish.Publishers`: an output that raises is disabled, the others go
+    on; when none is left, ``publishers.alive`` is False and the session ends).
     """
     stop = stop or threading.Event()
     animator = LiveAnimator(model, method=method, alphabet=alphabet, delay=delay)
@@ -359,6 +361,9 @@ def run_live(model: Any, url: str, publishers: Any, *, rate: float = 25.0, metho
             pcs = animator.frame(now - delay)
             faps = model.fap_map(pcs)
             publishers.frame(sent, now - delay, now, faps, pcs, "synthetic", (), 0.0)
+            if not publishers.alive:  # every output raised (this frame reached none): nothing left to send to
+                log.error("live: every output was disabled; stopping")
+                break
             sent += 1
             wait = t0 + sent / rate - time.monotonic()
             if wait > 0:

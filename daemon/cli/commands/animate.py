@@ -2,6 +2,12 @@
 
 The options shared with ``speak`` (output files, transition method, rate, expressions, publishing) are
 defined here and reused by :mod:`.speak`.
+
+With ``--publish`` (and ``--live``) an output that raises (a full disk under the ``.fap`` output, a
+closed socket) is disabled and the animation goes on to its end on the other outputs (it stops early
+only when none is left); the command then says which output failed, on which frame and why, in one
+``error:`` line each, and exits 1: the files it wrote and the other outputs' streams are whole, but
+the stream the config asked for is not.
 """
 
 from __future__ import annotations
@@ -73,10 +79,11 @@ def resolve_expressions(model: Any,
 
 
 def render(args: argparse.Namespace, model: Any, segments: Sequence[Any], *, duration: float | None = None,
-           mapper: Any = None, name: str | None = None, preview: bool = True) -> Any:
+           mapper: Any = None, name: str | None = None, preview: bool = True) -> tuple[Any, int]:
     """Animate ``segments`` with the parsed options; write the files (and the ``--preview`` unless
     ``preview`` is False: ``speak`` writes it after the audio); publish when asked. Returns the
-    :class:`~visemespace.daemon.speech.animate.Animation`."""
+    :class:`~visemespace.daemon.speech.animate.Animation` and the exit status of the publishing (0, or
+    1 when an output was disabled: see :func:`report_outputs`)."""
     from ...speech.animate import animate, write_fap, write_fap_csv
 
     anim = animate(model, segments, method=args.method, rate=args.rate, mapper=mapper,
@@ -101,9 +108,8 @@ def render(args: argparse.Namespace, model: Any, segments: Sequence[Any], *, dur
     if not args.out and args.csv is None and not args.publish and not args.preview:
         print(f"{anim.n_frames} frames at {anim.rate:g} fps ({anim.duration:.3f} s); nothing written "
               "(give --out, --csv, --preview or --publish)")
-    if args.publish:
-        publish_live(args, model, anim)
-    return anim
+    status = publish_live(args, model, anim) if args.publish else 0
+    return anim, status
 
 
 def write_animation_preview(args: argparse.Namespace, model: Any, anim: Any, name: str | None,
@@ -116,7 +122,35 @@ def write_animation_preview(args: argparse.Namespace, model: Any, anim: Any, nam
     print(f"preview -> {args.preview}")
 
 
+def no_output(pubs: Any) -> None:
+    """A ``--config`` that enables no output: ``UsageError`` (there would be nothing to publish to)."""
+    if not pubs.alive:
+        pubs.close()
+        raise UsageError("--publish: the config enables no output (turn on [publish.zmq], [publish.osc] ...)")
+
+
+def report_outputs(command: str, pubs: Any, sent: int, total: int | None = None) -> int:
+    """After publishing through ``pubs`` (closed): one ``error:`` line on stderr per disabled output, then
+    how many frames went out and where. Returns the exit status: 1 when an output was disabled, else 0.
+
+    ``total``: the frames the animation has (None: a live session, no total).
+    """
+    for name, d in pubs.disabled.items():
+        print(f"visemespace {command}: error: output {name} failed {d.describe()} and was disabled: {d.error}",
+              file=sys.stderr)
+    of = f" of {total}" if total is not None and sent != total else ""
+    if not pubs.disabled:
+        print(f"published {sent}{of} frames", file=sys.stderr)
+    elif pubs.outputs:
+        print(f"published {sent}{of} frames on {', '.join(pubs.outputs)}", file=sys.stderr)
+    else:
+        print(f"published {sent}{of} frames: every output was disabled", file=sys.stderr)
+    return 1 if pubs.disabled else 0
+
+
 def publish_live(args: argparse.Namespace, model: Any, anim: Any) -> int:
+    """``--publish``: the animation in real time through the configured outputs; the exit status
+    (:func:`report_outputs`)."""
     import zmq
 
     from ...config import Config, load_config
@@ -125,6 +159,7 @@ def publish_live(args: argparse.Namespace, model: Any, anim: Any) -> int:
 
     config = load_config(args.config) if args.config else Config()
     pubs = Publishers(config, model.fap_map.numbers, fps=anim.rate, context=zmq.Context.instance(), model=model)
+    no_output(pubs)
     stop = threading.Event()
     try:
         where = pubs.endpoint or "the configured outputs"
@@ -134,8 +169,7 @@ def publish_live(args: argparse.Namespace, model: Any, anim: Any) -> int:
         sent = publish(anim, pubs, stop=stop)
     finally:
         pubs.close()
-    print(f"published {sent} frames", file=sys.stderr)
-    return sent
+    return report_outputs(args.command, pubs, sent, anim.n_frames)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -156,14 +190,14 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("give a LABELS file, or --live URL for live phoneme events")
     segments = load_labels(args.labels, tier=args.tier)
     mapper = PhonemeMapper(args.alphabet)
-    render(args, model, segments, mapper=mapper, name=Path(args.labels).stem)
+    _, status = render(args, model, segments, mapper=mapper, name=Path(args.labels).stem)
     if mapper.unknown:
         print("unknown phonemes (shown as neutral): " + ", ".join(sorted(mapper.unknown)), file=sys.stderr)
-    return 0
+    return status
 
 
 def run_live_command(args: argparse.Namespace, model: Any) -> int:
-    """``animate --live URL``: publish until Ctrl-C."""
+    """``animate --live URL``: publish until Ctrl-C (or until every output was disabled)."""
     import zmq
 
     from ...config import Config, load_config
@@ -172,6 +206,7 @@ def run_live_command(args: argparse.Namespace, model: Any) -> int:
 
     config = load_config(args.config) if args.config else Config()
     pubs = Publishers(config, model.fap_map.numbers, fps=args.rate, context=zmq.Context.instance(), model=model)
+    no_output(pubs)
 
     def ready(receiver: PhonemeReceiver) -> None:
         print(f"listening for phonemes on {receiver.scheme}://{receiver.host}:{receiver.port}; publishing "
@@ -183,5 +218,4 @@ def run_live_command(args: argparse.Namespace, model: Any) -> int:
                         delay=args.delay, on_ready=ready)
     finally:
         pubs.close()
-    print(f"published {sent} frames", file=sys.stderr)
-    return 0
+    return report_outputs(args.command, pubs, sent)

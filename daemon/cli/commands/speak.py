@@ -57,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
         write_csv(segments, args.phonemes)
         print(f"{len(segments)} phonemes -> {args.phonemes}")
     name = Path(args.out).stem if args.out else "speech"
-    anim = render(args, model, segments, duration=speech.duration + lead, mapper=mapper, name=name, preview=False)
+    anim, status = render(args, model, segments, duration=speech.duration + lead, mapper=mapper, name=name,
+                          preview=False)
     audio = pad_audio(speech.audio, speech.sample_rate, lead, anim.duration)
     if args.wav:
         write_wav(args.wav, audio, speech.sample_rate)
@@ -69,4 +70,4 @@ def run(args: argparse.Namespace) -> int:
             if Path(args.preview).suffix.lower() == ".mp4":  # the sound goes in with the face
                 wav = Path(args.wav) if args.wav else write_wav(Path(tmp) / "speech.wav", audio, speech.sample_rate)
             write_animation_preview(args, model, anim, name, wav)
-    return 0
+    return status  # 1 when a --publish output was disabled (the files above are whole)
