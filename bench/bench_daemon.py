@@ -28,7 +28,7 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import msgpack
@@ -51,7 +51,7 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
 # -- the child: daemon or bare relay ------------------------------------------------------------------------
 
 
-def serve(mode: str, url: str, endpoint: str, model_path: str) -> None:
+def serve(mode: str, url: str, endpoint: str, model_path: str, sink_ports: list[int] | None = None) -> None:
     stop = {"flag": False}
 
     def on_term(*_: object) -> None:
@@ -72,13 +72,15 @@ def serve(mode: str, url: str, endpoint: str, model_path: str) -> None:
         if mode == "daemon-all":  # bench_outputs: every face output on as well
             from visemespace.daemon.config import LiveLinkConfig, LslConfig, VmcConfig
 
-            sinks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
-            for sink in sinks:  # bound, never read: the datagrams go somewhere, as to a renderer
-                sink.bind(("127.0.0.1", 0))
+            if sink_ports is None:  # bound here, never read: the datagrams go somewhere, as to a renderer
+                sinks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+                for sink in sinks:
+                    sink.bind(("127.0.0.1", 0))
+                sink_ports = [sink.getsockname()[1] for sink in sinks]
             on = set(os.environ.get("BENCH_FACE_OUTPUTS", "blend,livelink,vmc,lsl").split(","))
             cfg = replace(cfg, zmq=replace(cfg.zmq, blendshapes="blend" in on),
-                          livelink=LiveLinkConfig(enabled="livelink" in on, port=sinks[0].getsockname()[1]),
-                          vmc=VmcConfig(enabled="vmc" in on, port=sinks[1].getsockname()[1], head=True),
+                          livelink=LiveLinkConfig(enabled="livelink" in on, port=sink_ports[0]),
+                          vmc=VmcConfig(enabled="vmc" in on, port=sink_ports[1], head=True),
                           lsl=LslConfig(enabled="lsl" in on, name=f"bench-{os.getpid()}", markers=True))
         if "BENCH_BATCH_FRAMES" in os.environ:  # for experiments: batch from this many drained frames
             from visemespace.daemon.service import worker
@@ -119,10 +121,15 @@ def serve(mode: str, url: str, endpoint: str, model_path: str) -> None:
 
 
 class Child:
-    def __init__(self, mode: str, url: str, endpoint: str, model_path: Path) -> None:
+    """A ``relay``, ``daemon`` or ``daemon-all`` child; ``sink_ports``: where ``daemon-all`` sends Live Link
+    and VMC (None: to sockets the child binds and never reads)."""
+
+    def __init__(self, mode: str, url: str, endpoint: str, model_path: Path,
+                 sink_ports: tuple[int, int] | None = None) -> None:
+        sinks = ["--sinks", f"{sink_ports[0]},{sink_ports[1]}"] if sink_ports is not None else []
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "bench.bench_daemon", "--serve", mode, "--url", url, "--endpoint", endpoint,
-             "--model", str(model_path)],
+             "--model", str(model_path), *sinks],
             cwd=ROOT, stdout=subprocess.PIPE, text=True)
         assert self.proc.stdout is not None
         line = self.proc.stdout.readline()
@@ -153,21 +160,79 @@ def _sub(ctx: zmq.Context, endpoint: str) -> zmq.Socket:
     return s
 
 
-def osc_run(mode: str, rate: float, seconds: float, model_path: Path, rec) -> tuple[list[float], float, int]:
-    """Paced OSC frames through a child; (latencies s, child CPU s over the window, frames sent)."""
+@dataclass
+class Run:
+    """One paced OSC run through a child.
+
+    Attributes:
+        lat: per frame that reached the ZeroMQ subscriber, its latency (s): receive - the source's send time.
+        in_daemon: per such frame, ``t_pub - t_recv`` from its envelope (s): the daemon's own share, from
+            the driver's receive stamp to the ZeroMQ send (absent in the relay's smaller messages: empty).
+        sinks: per output (``zmq``, and the UDP sinks ``livelink`` and ``vmc`` when given), the arrival
+            time (s, wall clock) of each message of the window, in order.
+        sent: the send time (s, wall clock) of each frame of the window.
+        cpu: the child's user + system CPU seconds over the window.
+    """
+
+    lat: list[float]
+    in_daemon: list[float]
+    sinks: dict[str, list[float]]
+    sent: list[float]
+    cpu: float
+
+    @property
+    def n(self) -> int:
+        return len(self.sent)
+
+
+def osc_run(mode: str, rate: float, seconds: float, model_path: Path, rec,
+            sinks: dict[str, socket.socket] | None = None) -> Run:
+    """Paced OSC frames through a child (``sinks``: bound UDP sockets ``livelink`` and ``vmc`` that a
+    ``daemon-all`` child sends to, read here like the ZeroMQ subscriber)."""
     from visemespace.drivers.osc.codec import OSCFrameEncoder
 
     port = free_port(socket.SOCK_DGRAM)
     endpoint = f"tcp://127.0.0.1:{free_port()}"
-    child = Child(mode, f"osc://127.0.0.1:{port}", endpoint, model_path)
+    sink_ports = None
+    if sinks:
+        sink_ports = (sinks["livelink"].getsockname()[1], sinks["vmc"].getsockname()[1])
+    child = Child(mode, f"osc://127.0.0.1:{port}", endpoint, model_path, sink_ports)
     ctx = zmq.Context()
     sub = _sub(ctx, endpoint)
+    poller = zmq.Poller()
+    poller.register(sub, zmq.POLLIN)
+    by_fd: dict[int, tuple[str, socket.socket]] = {}
+    for name, sock in (sinks or {}).items():
+        poller.register(sock, zmq.POLLIN)
+        by_fd[sock.fileno()] = (name, sock)
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     enc = OSCFrameEncoder(rec.labels)
     pos = rec.positions.astype(np.float64)
-    lat: list[float] = []
+    run = Run([], [], {"zmq": [], **{name: [] for name in sinks or {}}}, [], 0.0)
+    window = False
+
+    def take(timeout_ms: int) -> bool:
+        got = False
+        for sock, _ in poller.poll(timeout_ms):
+            got = True
+            if sock is sub:
+                _, payload = sub.recv_multipart()
+                t = time.time()
+                if window:
+                    run.sinks["zmq"].append(t)
+                    m = msgpack.unpackb(payload, strict_map_key=False)
+                    run.lat.append(t - m["t_source"])  # (the driver gives the OSC time tag in seconds)
+                    if "t_pub" in m and "t_recv" in m and mode != "relay":
+                        run.in_daemon.append(m["t_pub"] - m["t_recv"])
+            else:  # a UDP sink (zmq.Poller gives back its file descriptor)
+                name, udp = by_fd[sock if isinstance(sock, int) else sock.fileno()]
+                udp.recv(65536)
+                if window:
+                    run.sinks[name].append(time.time())
+        return got
+
     try:
-        # join: send until the subscriber sees a frame, then drain
+        # join: send until the subscriber sees a frame, then drain every socket until all are quiet
         seq = 0
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
@@ -175,8 +240,9 @@ def osc_run(mode: str, rate: float, seconds: float, model_path: Path, rec) -> tu
             seq += 1
             if sub.poll(20):
                 break
-        while sub.poll(200):
-            sub.recv_multipart()
+        while take(200):
+            pass
+        window = True
         n = int(rate * seconds)
         cpu0 = child.cpu()
         t0 = time.monotonic()
@@ -186,21 +252,20 @@ def osc_run(mode: str, rate: float, seconds: float, model_path: Path, rec) -> tu
                 now = time.monotonic()
                 if now >= due:
                     break
-                if sub.poll(max(0, int((due - now) * 1000) - 1)):
-                    topic, payload = sub.recv_multipart()
-                    lat.append(time.time() - msgpack.unpackb(payload, strict_map_key=False)["t_source"])
-            tx.sendto(enc.encode(seq, int(time.time() * 1e6), pos[seq % len(pos)]), ("127.0.0.1", port))
+                take(max(0, int((due - now) * 1000) - 1))
+            t_send = time.time()
+            tx.sendto(enc.encode(seq, int(t_send * 1e6), pos[seq % len(pos)]), ("127.0.0.1", port))
+            run.sent.append(t_send)
             seq += 1
-        while len(lat) < n and sub.poll(1000):
-            topic, payload = sub.recv_multipart()
-            lat.append(time.time() - msgpack.unpackb(payload, strict_map_key=False)["t_source"])
-        cpu = child.cpu() - cpu0
+        while (len(run.lat) < n or any(len(v) < n for v in run.sinks.values())) and take(1000):
+            pass
+        run.cpu = child.cpu() - cpu0
     finally:
         tx.close()
         sub.close(0)
         ctx.term()
         child.stop()
-    return lat, cpu, n
+    return run
 
 
 def push_run(mode: str, speed: float, seconds: float, model_path: Path, rec) -> tuple[bool, float]:
@@ -268,10 +333,10 @@ def latency(model_path: Path, rec, reps: int) -> None:
         got = sent = 0
         for _ in range(reps):
             for m in ("relay", "daemon"):
-                lat, _, n = osc_run(m, rate, seconds, model_path, rec)
-                runs[m].append([x * 1000 for x in percentiles(lat, (50, 99))])
+                r = osc_run(m, rate, seconds, model_path, rec)
+                runs[m].append([x * 1000 for x in percentiles(r.lat, (50, 99))])
                 if m == "daemon":
-                    got, sent = got + len(lat), sent + n
+                    got, sent = got + len(r.lat), sent + r.n
         med = {m: np.median(np.array(v), axis=0).tolist() for m, v in runs.items()}
         row(f"{rate:g} Hz p50 ({got}/{sent} frames arrived)", med["daemon"][0], "ms", med["relay"][0], "relay")
         row(f"{rate:g} Hz p99", med["daemon"][1], "ms", med["relay"][1], "relay")
@@ -285,8 +350,8 @@ def cpu_per_frame(model_path: Path, rec, reps: int) -> None:
     cpu: dict[str, list[float]] = {"relay": [], "daemon": []}
     for _ in range(reps):
         for m in ("relay", "daemon"):
-            _, c, n = osc_run(m, 250.0, 3.0, model_path, rec)
-            cpu[m].append(c / n * 1e6)
+            r = osc_run(m, 250.0, 3.0, model_path, rec)
+            cpu[m].append(r.cpu / r.n * 1e6)
     row("daemon CPU per frame", float(np.median(cpu["daemon"])), "us", float(np.median(cpu["relay"])), "relay")
 
 
@@ -310,8 +375,9 @@ if __name__ == "__main__":
     ap.add_argument("--url")
     ap.add_argument("--endpoint")
     ap.add_argument("--model")
+    ap.add_argument("--sinks", help="daemon-all: Live Link and VMC ports, comma-separated")
     a = ap.parse_args()
     if a.serve:
-        serve(a.serve, a.url, a.endpoint, a.model)
+        serve(a.serve, a.url, a.endpoint, a.model, [int(p) for p in a.sinks.split(",")] if a.sinks else None)
     else:
         main()

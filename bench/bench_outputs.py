@@ -5,10 +5,15 @@
    coordinates (:class:`BlendshapeStage`), the whole :class:`FaceStage`, a Live Link Face packet, a VMC
    bundle (each encoded and sent to a bound loopback UDP port that the kernel queues or drops for; nothing
    reads it while timing), and the LSL outlets (FAP, ARKit, Mocap) pushed with their timestamp.
-2. The 1 kHz latency of ``bench_daemon`` (OSC source -> daemon -> ZeroMQ subscriber) with every output
-   on (Live Link and VMC to bound loopback sinks, LSL with markers and no inlet, the ZeroMQ blendshapes
-   map) next to the daemon with ZeroMQ alone and the bare relay, alternating runs; the p99 added by the
-   daemon with all outputs on is the target (<= 0.5 ms). Also the child's CPU time per frame (user +
+2. The 1 kHz latency of ``bench_daemon`` (OSC source -> daemon -> subscriber) with every output on next to
+   the daemon with ZeroMQ alone and the bare relay, alternating runs. With all outputs on, Live Link and
+   VMC go to UDP sockets that this process reads beside the ZeroMQ subscriber, so each output's latency
+   is measured where a renderer would receive it (the k-th datagram of the window is frame k: a run in
+   which a sink lost or gained one is reported and gives no last-output figure); LSL runs with markers
+   and no inlet (its push is in the worker's path; its network side is liblsl's threads), and the ZeroMQ
+   messages carry the blendshapes map. The target is the p99, per frame, of the *last* of its outputs
+   to arrive, minus the relay's p99 in the same round: <= 0.5 ms. Also ``t_pub - t_recv`` from the
+   envelopes (the daemon's own share, without the transports) and the child's CPU time per frame (user +
    system), which a loaded machine disturbs less than latency.
 
 ``python -m bench outputs`` runs it (``bench/__main__.py`` finds every ``bench_*`` module);
@@ -100,25 +105,91 @@ def per_frame() -> None:
     rx.close()
 
 
-def all_outputs(reps: int = 3) -> None:
+def _udp_sink() -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
+    sock.bind(("127.0.0.1", 0))
+    return sock
+
+
+def _to_last_output(r) -> list[float] | None:
+    """Per frame of the window, send -> the arrival of its last output (s); None when an output lost or
+    added messages (then the k-th message of each is not known to be frame k)."""
+    n = r.n
+    if any(len(v) != n for v in r.sinks.values()):
+        return None
+    last = np.max(np.array(list(r.sinks.values())), axis=0)
+    return (last - np.array(r.sent)).tolist()
+
+
+def all_outputs(reps: int = int(os.environ.get("BENCH_OUTPUTS_REPS", "5")), seconds: float = 3.0) -> None:
     from visemespace.drivers.recordings import load_recording
 
     rec = load_recording(TAKE)
-    print(f"  1 kHz latency OSC source -> ZMQ subscriber (ms), {reps} alternating runs of 3 s:")
-    runs: dict[str, list[list[float]]] = {"relay": [], "daemon": [], "daemon-all": []}
-    for _ in range(reps):
-        for m in runs:
-            lat, cpu, n = osc_run(m, 1000.0, 3.0, MODEL, rec)
-            runs[m].append([x * 1000 for x in percentiles(lat, (50, 99))] + [len(lat) / n, cpu / n * 1e6])
-    med = {m: np.median(np.array(v), axis=0).tolist() for m, v in runs.items()}
-    row("daemon, all outputs on: p50", med["daemon-all"][0], "ms", med["daemon"][0], "zmq only")
-    row("daemon, all outputs on: p99", med["daemon-all"][1], "ms", med["daemon"][1], "zmq only")
-    row("relay p99 (the transport alone)", med["relay"][1], "ms")
-    added = [a[1] - r[1] for a, r in zip(runs["daemon-all"], runs["relay"], strict=True)]
-    print(f"  {'p99 added by the daemon with all outputs (per run)':<52} "
-          + " ".join(f"{x:.3f}" for x in added) + f" ms; median {float(np.median(added)):.3f} ms (target <= 0.5)")
-    print(f"  {'frames arrived (all outputs)':<52} {100 * med['daemon-all'][2]:.1f} %")
-    row("child CPU per frame, all outputs on", med["daemon-all"][3], "us", med["daemon"][3], "zmq only")
+    sinks = {"livelink": _udp_sink(), "vmc": _udp_sink()}
+    print(f"  1 kHz, OSC source -> daemon -> every output read in this process (ms), {reps} alternating runs "
+          f"of {seconds:g} s (median over runs):")
+    modes = ("relay", "daemon", "daemon-all")
+    res: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
+    unmatched = 0
+    try:
+        for _ in range(reps):
+            for m in modes:
+                r = osc_run(m, 1000.0, seconds, MODEL, rec, sinks if m == "daemon-all" else None)
+                z50, z99 = percentiles(r.lat, (50, 99))
+                d = {"p50": z50 * 1e3, "p99": z99 * 1e3, "arrived": len(r.lat) / r.n, "cpu": r.cpu / r.n * 1e6,
+                     "in_daemon_p99": percentiles(r.in_daemon, (99,))[0] * 1e3}
+                if m == "daemon-all":
+                    for name in sinks:
+                        got = r.sinks[name]
+                        d[f"{name}_arrived"] = len(got) / r.n
+                        if len(got) == r.n:
+                            d[f"{name}_p99"] = percentiles((np.array(got) - r.sent).tolist(), (99,))[0] * 1e3
+                    last = _to_last_output(r)
+                    if last is None:
+                        unmatched += 1
+                    else:
+                        d["last_p50"], d["last_p99"] = (x * 1e3 for x in percentiles(last, (50, 99)))
+                res[m].append(d)
+    finally:
+        for sock in sinks.values():
+            sock.close()
+
+    def med(m: str, key: str) -> float:
+        vals = [d[key] for d in res[m] if key in d]
+        return float(np.median(vals)) if vals else float("nan")
+
+    row("relay (the transport alone): p50", med("relay", "p50"), "ms")
+    row("relay: p99", med("relay", "p99"), "ms")
+    row("daemon, ZeroMQ only: p50", med("daemon", "p50"), "ms", med("relay", "p50"), "relay")
+    row("daemon, ZeroMQ only: p99", med("daemon", "p99"), "ms", med("relay", "p99"), "relay")
+    row("all outputs on, ZeroMQ subscriber: p50", med("daemon-all", "p50"), "ms", med("daemon", "p50"), "zmq only")
+    row("all outputs on, ZeroMQ subscriber: p99", med("daemon-all", "p99"), "ms", med("daemon", "p99"), "zmq only")
+    row("all outputs on, Live Link sink: p99", med("daemon-all", "livelink_p99"), "ms", med("daemon", "p99"),
+        "zmq only")
+    row("all outputs on, VMC sink: p99", med("daemon-all", "vmc_p99"), "ms", med("daemon", "p99"), "zmq only")
+    row("all outputs on, the last output of each frame: p50", med("daemon-all", "last_p50"), "ms",
+        med("daemon", "p50"), "zmq only")
+    row("all outputs on, the last output of each frame: p99", med("daemon-all", "last_p99"), "ms",
+        med("daemon", "p99"), "zmq only")
+    row("in the daemon (t_pub - t_recv) p99, all outputs on", med("daemon-all", "in_daemon_p99"), "ms",
+        med("daemon", "in_daemon_p99"), "zmq only")
+
+    def added(key: str, m: str) -> list[float]:
+        return [d[key] - r["p99"] for d, r in zip(res[m], res["relay"], strict=True) if key in d]
+
+    for label, vals in (("p99 added, ZeroMQ only (daemon - relay)", added("p99", "daemon")),
+                        ("p99 added, all outputs (last output - relay)", added("last_p99", "daemon-all"))):
+        if vals:
+            print(f"  {label:<52} median {float(np.median(vals)):.3f} ms; runs "
+                  + " ".join(f"{x:.3f}" for x in vals))
+    print(f"  {'target: p99 added with all outputs':<52} <= 0.5 ms")
+    arrived = {k: 100 * med("daemon-all", k) for k in ("arrived", "livelink_arrived", "vmc_arrived")}
+    print(f"  {'messages arrived, all outputs (zmq, livelink, vmc)':<52} "
+          + ", ".join(f"{v:.1f} %" for v in arrived.values())
+          + (f"; {unmatched} run(s) with a lost datagram (no last-output figure)" if unmatched else ""))
+    row("child CPU per frame, all outputs on", med("daemon-all", "cpu"), "us", med("daemon", "cpu"), "zmq only")
+    row("child CPU per frame, relay", med("relay", "cpu"), "us")
 
 
 def main() -> None:
