@@ -42,6 +42,33 @@ TAKE = ROOT / "daemon" / "data" / "jaw.c3d"  # bundled: the AnimFace jaw take in
 MODEL = ROOT / "daemon" / "data" / "jaw-model.npz"  # bundled model trained on it
 
 
+def realtime_priority() -> int:
+    """``BENCH_RT``: the SCHED_FIFO priority of the children (and, one above, of this process), 0 = off."""
+    return int(os.environ.get("BENCH_RT", "0") or 0)
+
+
+def can_fifo(prio: int = 10) -> bool:
+    """Whether a child can run under SCHED_FIFO here (root, or CAP_SYS_NICE / RLIMIT_RTPRIO)."""
+    try:
+        return subprocess.run(["chrt", "-f", str(prio), "true"], capture_output=True, timeout=10).returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        return False
+
+
+def enter_realtime() -> str:
+    """With ``BENCH_RT``, put this process (source and subscriber) under SCHED_FIFO one above the children,
+    so what the figures show is the daemon, not this process waiting for a core; '' or why it could not."""
+    prio = realtime_priority()
+    if not prio:
+        return "default scheduling (BENCH_RT=N runs the children under SCHED_FIFO N)"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio + 1))
+    except (OSError, AttributeError) as exc:
+        why = f"BENCH_RT={prio}: cannot use SCHED_FIFO here ({exc}); run as root or with CAP_SYS_NICE"
+        raise SystemExit(why) from None
+    return f"SCHED_FIFO: children at {prio}, this process at {prio + 1} (BENCH_RT)"
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
@@ -125,10 +152,17 @@ class Child:
     and VMC (None: to sockets the child binds and never reads)."""
 
     def __init__(self, mode: str, url: str, endpoint: str, model_path: Path,
-                 sink_ports: tuple[int, int] | None = None) -> None:
+                 sink_ports: tuple[int, int] | None = None, fifo: int | None = None) -> None:
         sinks = ["--sinks", f"{sink_ports[0]},{sink_ports[1]}"] if sink_ports is not None else []
+        # fifo (default BENCH_RT=N): the child runs under SCHED_FIFO priority N (chrt), as
+        # configs/visemespace.service runs the daemon; BENCH_CHILD_PREFIX (experiments): any other command
+        # to run it under, e.g. "nice -n -10"
+        prefix = os.environ.get("BENCH_CHILD_PREFIX", "").split()
+        fifo = realtime_priority() if fifo is None else fifo
+        if fifo:
+            prefix = ["chrt", "-f", str(fifo), *prefix]
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "bench.bench_daemon", "--serve", mode, "--url", url, "--endpoint", endpoint,
+            [*prefix, sys.executable, "-m", "bench.bench_daemon", "--serve", mode, "--url", url, "--endpoint", endpoint,
              "--model", str(model_path), *sinks],
             cwd=ROOT, stdout=subprocess.PIPE, text=True)
         assert self.proc.stdout is not None
@@ -186,9 +220,10 @@ class Run:
 
 
 def osc_run(mode: str, rate: float, seconds: float, model_path: Path, rec,
-            sinks: dict[str, socket.socket] | None = None) -> Run:
+            sinks: dict[str, socket.socket] | None = None, fifo: int | None = None) -> Run:
     """Paced OSC frames through a child (``sinks``: bound UDP sockets ``livelink`` and ``vmc`` that a
-    ``daemon-all`` child sends to, read here like the ZeroMQ subscriber)."""
+    ``daemon-all`` child sends to, read here like the ZeroMQ subscriber; ``fifo``: the child's SCHED_FIFO
+    priority, None = ``BENCH_RT``, 0 = default scheduling)."""
     from visemespace.drivers.osc.codec import OSCFrameEncoder
 
     port = free_port(socket.SOCK_DGRAM)
@@ -196,7 +231,7 @@ def osc_run(mode: str, rate: float, seconds: float, model_path: Path, rec,
     sink_ports = None
     if sinks:
         sink_ports = (sinks["livelink"].getsockname()[1], sinks["vmc"].getsockname()[1])
-    child = Child(mode, f"osc://127.0.0.1:{port}", endpoint, model_path, sink_ports)
+    child = Child(mode, f"osc://127.0.0.1:{port}", endpoint, model_path, sink_ports, fifo)
     ctx = zmq.Context()
     sub = _sub(ctx, endpoint)
     poller = zmq.Poller()

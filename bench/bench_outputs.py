@@ -29,7 +29,7 @@ import time
 import numpy as np
 import zmq
 
-from bench.bench_daemon import MODEL, TAKE, osc_run
+from bench.bench_daemon import MODEL, TAKE, can_fifo, enter_realtime, osc_run, realtime_priority
 from bench.common import per_call, percentiles, row
 
 
@@ -128,18 +128,24 @@ def all_outputs(reps: int = int(os.environ.get("BENCH_OUTPUTS_REPS", "5")), seco
     rec = load_recording(TAKE)
     sinks = {"livelink": _udp_sink(), "vmc": _udp_sink()}
     print(f"  1 kHz, OSC source -> daemon -> every output read in this process (ms), {reps} alternating runs "
-          f"of {seconds:g} s (median over runs):")
-    modes = ("relay", "daemon", "daemon-all")
+          f"of {seconds:g} s (median over runs); {enter_realtime()}:")
+    # name -> (child mode, SCHED_FIFO priority: None = BENCH_RT's, as the other benchmarks)
+    modes: dict[str, tuple[str, int | None]] = {"relay": ("relay", None), "daemon": ("daemon", None),
+                                                "daemon-all": ("daemon-all", None)}
+    fifo = not realtime_priority() and can_fifo()
+    if fifo:  # the same two again, each child under SCHED_FIFO 10 (configs/visemespace.service)
+        modes.update({"relay-fifo": ("relay", 10), "daemon-all-fifo": ("daemon-all", 10)})
     res: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
     unmatched = 0
     try:
         for _ in range(reps):
-            for m in modes:
-                r = osc_run(m, 1000.0, seconds, MODEL, rec, sinks if m == "daemon-all" else None)
+            for m, (child, prio) in modes.items():
+                all_on = child == "daemon-all"
+                r = osc_run(child, 1000.0, seconds, MODEL, rec, sinks if all_on else None, prio)
                 z50, z99 = percentiles(r.lat, (50, 99))
                 d = {"p50": z50 * 1e3, "p99": z99 * 1e3, "arrived": len(r.lat) / r.n, "cpu": r.cpu / r.n * 1e6,
                      "in_daemon_p99": percentiles(r.in_daemon, (99,))[0] * 1e3}
-                if m == "daemon-all":
+                if all_on:
                     for name in sinks:
                         got = r.sinks[name]
                         d[f"{name}_arrived"] = len(got) / r.n
@@ -178,8 +184,13 @@ def all_outputs(reps: int = int(os.environ.get("BENCH_OUTPUTS_REPS", "5")), seco
     def added(key: str, m: str) -> list[float]:
         return [d[key] - r["p99"] for d, r in zip(res[m], res["relay"], strict=True) if key in d]
 
+    def added_fifo() -> list[float]:
+        return [d["last_p99"] - r["p99"] for d, r in zip(res["daemon-all-fifo"], res["relay-fifo"], strict=True)
+                if "last_p99" in d]
+
     for label, vals in (("p99 added, ZeroMQ only (daemon - relay)", added("p99", "daemon")),
-                        ("p99 added, all outputs (last output - relay)", added("last_p99", "daemon-all"))):
+                        ("p99 added, all outputs (last output - relay)", added("last_p99", "daemon-all")),
+                        ("  the same, both children under SCHED_FIFO 10", added_fifo() if fifo else [])):
         if vals:
             print(f"  {label:<52} median {float(np.median(vals)):.3f} ms; runs "
                   + " ".join(f"{x:.3f}" for x in vals))
@@ -188,6 +199,14 @@ def all_outputs(reps: int = int(os.environ.get("BENCH_OUTPUTS_REPS", "5")), seco
     print(f"  {'messages arrived, all outputs (zmq, livelink, vmc)':<52} "
           + ", ".join(f"{v:.1f} %" for v in arrived.values())
           + (f"; {unmatched} run(s) with a lost datagram (no last-output figure)" if unmatched else ""))
+    if fifo:
+        row("SCHED_FIFO 10: relay p99", med("relay-fifo", "p99"), "ms", med("relay", "p99"), "default")
+        row("SCHED_FIFO 10: all outputs, last output p99", med("daemon-all-fifo", "last_p99"), "ms",
+            med("daemon-all", "last_p99"), "default")
+        row("SCHED_FIFO 10: in the daemon (t_pub - t_recv) p99", med("daemon-all-fifo", "in_daemon_p99"), "ms",
+            med("daemon-all", "in_daemon_p99"), "default")
+    elif not realtime_priority():
+        print("  (SCHED_FIFO not permitted here: the rows under the service's scheduling were not measured)")
     row("child CPU per frame, all outputs on", med("daemon-all", "cpu"), "us", med("daemon", "cpu"), "zmq only")
     row("child CPU per frame, relay", med("relay", "cpu"), "us")
 
