@@ -3,7 +3,8 @@
 :data:`OUTPUTS` maps an output name (the ``[publish.NAME]`` config section, see
 :data:`visemespace.daemon.config.PUBLISH_SECTIONS`) to the module and class that implements it, as
 ``drivers.SCHEMES`` does for sources. Every output class follows :class:`Publisher`. A new output (Live
-Link, VMC, LSL ...) is one module here, one entry in :data:`OUTPUTS` and one config section.
+Link, VMC, LSL ...) is one module here, one entry in :data:`OUTPUTS` and one config section. (The
+protocol lives in :mod:`.protocol`, so the guard can name it without importing this package.)
 
 Every sender calls its outputs through one :class:`~.guard.OutputGuard`, so an output that raises is
 closed and disabled while the others go on: the daemon's worker thread opens the enabled outputs with
@@ -19,7 +20,7 @@ import importlib
 import logging
 import time
 from collections.abc import Mapping, Sequence
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import zmq
@@ -28,6 +29,7 @@ from ..config import PUBLISH_SECTIONS, Config
 from ..core.model import Model
 from .face import Face, FaceStage
 from .guard import Call, Disabled, OutputGuard
+from .protocol import Publisher
 from .zmq import PublishError
 
 log = logging.getLogger(__name__)
@@ -44,60 +46,6 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     "vmc": ("vmc", "VmcPublisher"),
     "lsl": ("lsl", "LslPublisher"),
 }
-
-
-class Publisher(Protocol):
-    """What every output implements (one instance per output, used by one thread).
-
-    ``frame`` and ``frames`` get the FAP values in the order of the ``numbers`` the output was opened with
-    (or last given to ``set_numbers``), and the frame's :class:`~.face.Face` (ARKit blendshapes, head
-    rotation, raw markers) when the config has a face output on (see :class:`~.face.FaceStage`). An output
-    that stamps its own publish time (ZeroMQ: ``t_pub`` in the message) returns it; the others return None
-    and the caller uses its own clock. Send errors it retries are counted in ``stats``, never raised; an
-    error it cannot go on after (a full disk, a closed socket) raises, and the sender's
-    :class:`~.guard.OutputGuard` disables this output.
-    """
-
-    @classmethod
-    def open(cls, section: Any, numbers: Sequence[int], *, fps: float | None = None,
-             context: zmq.Context | None = None, labels: Sequence[str] = ()) -> Publisher:
-        """Open the output its config ``section`` describes; ``fps`` is the source's rate when known,
-        ``labels`` the model's marker labels (for outputs that send raw markers).
-
-        Raises:
-            PublishError: a socket cannot be bound (one line saying which and why).
-        """
-        ...
-
-    def set_numbers(self, numbers: Sequence[int]) -> None:
-        """The model changed (reload): later frames carry these FAP numbers."""
-        ...
-
-    def frame(self, seq: int, t_source: float | None, t_recv: float, faps: np.ndarray, pcs: np.ndarray,
-              head: str, filled: Sequence[str], residual_mm: float, face: Face | None = None,
-              clamped: int = 0) -> float | None:
-        """One frame. ``faps``: (n_fap,) int32; ``pcs``: (K,) float64; ``clamped``: unidirectional FAPs
-        clamped at 0 in it (``FrameResult.clamped``)."""
-        ...
-
-    def frames(self, seqs: Sequence[int], t_sources: Sequence[float | None], t_recvs: Sequence[float],
-               faps: np.ndarray, pcs: np.ndarray, heads: Sequence[str], filled: Sequence[Sequence[str]],
-               residual_mm: Sequence[float], face: Face | None = None,
-               clamped: Sequence[int] | None = None) -> list[float] | None:
-        """B frames, each exactly as :meth:`frame` would send it. ``faps``: (B, n_fap); ``pcs``: (B, K);
-        ``face`` with a leading B axis; ``clamped``: B counts (None: all 0)."""
-        ...
-
-    def status(self, status: Mapping[str, Any]) -> None:
-        """The once-a-second status map (sent, or a cue to flush)."""
-        ...
-
-    def stats(self) -> dict[str, int]:
-        """Counters for the status map's ``publish`` entry, keys prefixed with the output name."""
-        ...
-
-    def close(self) -> None:
-        ...
 
 
 def publisher_class(name: str) -> Any:

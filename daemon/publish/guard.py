@@ -33,8 +33,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from . import Publisher
     from .face import Face
+    from .protocol import Publisher
 
 log = logging.getLogger(__name__)
 
