@@ -17,8 +17,8 @@ raising (OSC to a host that refuses datagrams: counted, retried) says so in its 
 attribute.
 
 Thread safety: :meth:`Worker.run` runs in one thread; :class:`Swaps` is the only thing other threads
-touch, and ``model``, ``labelmap``, ``publish_stats`` and ``guard`` (whose ``outputs`` and ``disabled``
-are replaced whole too) are replaced whole (read-only elsewhere).
+touch, and ``model``, ``labelmap``, ``publish_stats`` and ``guard`` are replaced whole (read-only
+elsewhere; so are the guard's ``outputs`` and ``disabled``).
 """
 
 from __future__ import annotations
