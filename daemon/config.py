@@ -95,13 +95,14 @@ class JournalMode(enum.StrEnum):
     PER_RUN = "per-run"
 
 
-def choice(kind: type[E], value: object, where: str) -> E:
-    """``value`` as a member of ``kind``; ``ConfigError`` naming ``where`` and the choices otherwise."""
+def choice(kind: type[E], value: object, where: str, error: type[Exception] = ConfigError) -> E:
+    """``value`` as a member of ``kind``; ``error`` (default ``ConfigError``) naming ``where`` and the
+    choices otherwise. Other modules parse their own closed sets with it, raising their own error type."""
     try:
         return kind(value)  # type: ignore[arg-type]  # (anything: a non-string fails like a typo)
     except ValueError:
         known = ", ".join(m.value for m in kind)
-        raise ConfigError(f"{where} must be one of {known}, got {value!r}") from None
+        raise error(f"{where} must be one of {known}, got {value!r}") from None
 
 
 class NameCase(enum.StrEnum):

@@ -40,7 +40,7 @@ from .expressions import FAP2_EXPRESSIONS, FAP2_MAX, Expression, apply, canonica
 from .keyframes import VisemeKeys, model_keyframes, neutral_coordinates, speech_keys
 from .labels import Segment
 from .phonemes import PhonemeMapper
-from .transitions import METHODS, TransitionError, catmull_rom, segment_keys, viseme_blend, weights
+from .transitions import Method, TransitionError, catmull_rom, segment_keys, viseme_blend, weights
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +67,7 @@ class Animation:
     segments: tuple[Segment, ...]
     visemes: np.ndarray
     centres: np.ndarray
-    method: str
+    method: Method
     fap1: np.ndarray
     fap2: np.ndarray
 
@@ -141,7 +141,7 @@ def with_rest(segments: Sequence[Segment], visemes: np.ndarray, t0: float, t1: f
     return np.array(centres, dtype=np.float64), vis
 
 
-def speech_path(method: str, times: np.ndarray, segments: Sequence[Segment], visemes: np.ndarray,
+def speech_path(method: Method, times: np.ndarray, segments: Sequence[Segment], visemes: np.ndarray,
                 keys: np.ndarray, e0: np.ndarray, span: tuple[float, float], ramp: float = REST_RAMP
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Viseme-space path (T, K) at ``times`` and FAP 1 fields (T, 3) (select1, select2, blend).
@@ -188,7 +188,7 @@ def expression_fields(names: Sequence[str], intensities: np.ndarray) -> np.ndarr
     return out
 
 
-def animate(model: Any, segments: Sequence[Segment], *, method: str = "dominance", rate: float = 25.0,
+def animate(model: Any, segments: Sequence[Segment], *, method: Method = Method.DOMINANCE, rate: float = 25.0,
             keys: VisemeKeys | None = None, mapper: PhonemeMapper | None = None,
             expressions: Sequence[tuple[Expression, float, tuple[float, float] | None]] = (),
             duration: float | None = None, attack: float = 0.3, release: float = 0.3,
@@ -196,7 +196,7 @@ def animate(model: Any, segments: Sequence[Segment], *, method: str = "dominance
     """Animate timed ``segments`` with ``model``.
 
     Args:
-        method: ``linear``, ``smooth`` or ``dominance``.
+        method: a :class:`.transitions.Method` (a name from outside: :func:`.transitions.parse_method`).
         rate: frames per second.
         keys: key-frames (default: the model's stored ones, else its authored defaults); viseme 0 is always
             the neutral face.
@@ -204,8 +204,6 @@ def animate(model: Any, segments: Sequence[Segment], *, method: str = "dominance
         duration: seconds to cover at least (default: the end of the last segment).
         pad: seconds of neutral rest before the first and after the last spoken phoneme.
     """
-    if method not in METHODS:
-        raise TransitionError(f"unknown transition method {method!r} (expected one of {', '.join(METHODS)})")
     if not rate > 0:
         raise TransitionError(f"frame rate must be positive, got {rate}")
     if not segments:

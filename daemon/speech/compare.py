@@ -15,6 +15,7 @@ Figures, per method, at ``--rate`` frames per second (default 100, so derivative
 from __future__ import annotations
 
 import argparse
+import enum
 from collections.abc import Sequence
 from typing import Any
 
@@ -24,13 +25,22 @@ from ...drivers.units import mm_per_unit
 from .animate import animate, marker_baseline, speech_path
 from .keyframes import model_keyframes, neutral_coordinates, speech_keys
 from .labels import Segment
-from .transitions import max_step, rms_jerk
-
-METHODS = ("linear", "smooth", "dominance", "marker spline")
+from .transitions import Method, max_step, rms_jerk
 
 
-def compare(model: Any, segments: Sequence[Segment], rate: float = 100.0) -> dict[str, dict[str, Any]]:
-    """{method: {"times", "markers" (T, n_face, 3), "faps" (T, n_fap), figures...}} for the four methods.
+class Baseline(enum.StrEnum):
+    """What the transition methods are compared with besides each other."""
+
+    MARKER_SPLINE = "marker spline"  # the key-frames' markers through a Catmull-Rom spline (marker_baseline)
+
+
+#: the rows of the comparison, in order: every transition method, then the baseline
+COMPARED: tuple[Method | Baseline, ...] = (*Method, *Baseline)
+
+
+def compare(model: Any, segments: Sequence[Segment], rate: float = 100.0) -> dict[Method | Baseline, dict[str, Any]]:
+    """{method: {"times", "markers" (T, n_face, 3), "faps" (T, n_fap), figures...}} for each of
+    :data:`COMPARED` (keys are its members, which compare equal to their names).
 
     The tracks cover the whole animation (with its neutral lead-in and tail); the figures are computed over
     the labels' own span, 0 to the end of the last segment, so they compare with animations without rest.
@@ -38,8 +48,8 @@ def compare(model: Any, segments: Sequence[Segment], rate: float = 100.0) -> dic
     keys = speech_keys(model, model_keyframes(model))
     e0 = neutral_coordinates(model)
     mm = mm_per_unit(model.units)
-    out: dict[str, dict[str, Any]] = {}
-    base = animate(model, segments, method="linear", rate=rate)
+    out: dict[Method | Baseline, dict[str, Any]] = {}
+    base = animate(model, segments, method=Method.LINEAR, rate=rate)
     times, centres, visemes = base.times, base.centres, base.visemes
     span = (float(times[0]), float(times[-1]))
     inside = (times >= 0.0) & (times <= max(s.end for s in segments) + 1e-9)
@@ -47,8 +57,8 @@ def compare(model: Any, segments: Sequence[Segment], rate: float = 100.0) -> dic
     key_markers = model.faces(keys[visemes]) * mm
     bilabial = visemes == 1
     pi = model.points_index
-    for method in METHODS:
-        if method == "marker spline":
+    for method in COMPARED:
+        if isinstance(method, Baseline):  # (one member: MARKER_SPLINE)
             markers, faps = marker_baseline(model, times, centres, visemes, keys)
             markers_c, faps_c = marker_baseline(model, centres, centres, visemes, keys)
         else:
@@ -75,7 +85,7 @@ def compare(model: Any, segments: Sequence[Segment], rate: float = 100.0) -> dic
     return out
 
 
-def table(results: dict[str, dict[str, Any]]) -> str:
+def table(results: dict[Method | Baseline, dict[str, Any]]) -> str:
     """The figures as a Markdown table."""
     lines = ["| method | RMS jerk, FAPs (FAPU/s³) | RMS jerk, markers (mm/s³) | key-frame error at centres, "
              "FAPs RMS (FAPU) | key-frame error, markers max (mm) | largest step (mm/frame) | "
@@ -86,8 +96,8 @@ def table(results: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def plot(model: Any, segments: Sequence[Segment], results: dict[str, dict[str, Any]], path: str,
-         visemes: np.ndarray) -> None:
+def plot(model: Any, segments: Sequence[Segment], results: dict[Method | Baseline, dict[str, Any]],
+         path: str, visemes: np.ndarray) -> None:
     """Lip gap, jaw drop and lip protrusion (mm from neutral) over time for each method."""
     import matplotlib
 
@@ -105,7 +115,7 @@ def plot(model: Any, segments: Sequence[Segment], results: dict[str, dict[str, A
         ("lip protrusion 8.1/8.2 (mm)", lambda m: 0.5 * (m[:, pi["8.1"], 2] + m[:, pi["8.2"], 2]
                                                        - nz[pi["8.1"], 2] - nz[pi["8.2"], 2])),
     )
-    styles = {"linear": ":", "smooth": "--", "dominance": "-", "marker spline": "-."}
+    styles = {Method.LINEAR: ":", Method.SMOOTH: "--", Method.DOMINANCE: "-", Baseline.MARKER_SPLINE: "-."}
     for ax, (label, fn) in zip(axes, tracks, strict=True):
         for s, v in zip(segments, visemes, strict=True):
             if v == 1:

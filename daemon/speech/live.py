@@ -38,6 +38,7 @@ anticipation (raise ``--delay`` to 0.2 for the full rounding lead); one that sen
 
 from __future__ import annotations
 
+import enum
 import logging
 import math
 import socket
@@ -51,11 +52,12 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from ..config import choice
 from .expressions import envelope
 from .keyframes import VisemeKeys, model_keyframes, neutral_coordinates, speech_keys
 from .labels import Segment
 from .phonemes import PhonemeMapper
-from .transitions import trajectory
+from .transitions import Method, trajectory
 
 log = logging.getLogger(__name__)
 
@@ -67,11 +69,48 @@ OSC_RESET = "/visemespace/reset"
 ABSOLUTE = 1e9
 MAX_DURATION = 10.0
 MAX_SKEW = 30.0  # seconds an absolute start may lie from the host clock
-SCHEMES = ("osc", "zmq+pull", "zmq+sub")
 
 
 class LiveError(ValueError):
     """A bad live-source URL or option."""
+
+
+class Scheme(enum.StrEnum):
+    """How phoneme events arrive: the scheme of a live source URL."""
+
+    OSC = "osc"            # UDP datagrams, OSC messages or bundles; binds
+    ZMQ_PULL = "zmq+pull"  # ZeroMQ PULL; binds, senders PUSH
+    ZMQ_SUB = "zmq+sub"    # ZeroMQ SUB connected to the sender's PUB, every topic
+
+
+@dataclass(frozen=True)
+class LiveSource:
+    """A parsed live source URL ``SCHEME://HOST:PORT`` (port 0: a free port, for the binding schemes)."""
+
+    scheme: Scheme
+    host: str
+    port: int
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "scheme", choice(Scheme, self.scheme, "the scheme", LiveError))
+        if not self.host or not 0 <= self.port <= 65535:
+            raise LiveError(f"a live phoneme source needs a host and a port in 0..65535, got {self.host!r}:{self.port}")
+
+    @classmethod
+    def parse(cls, url: str) -> LiveSource:
+        """``url`` as a source; ``LiveError`` naming the schemes when it is not ``SCHEME://HOST:PORT``."""
+        scheme, sep, rest = url.partition("://")
+        host, _, port = rest.rpartition(":")
+        if not sep or not host or not port.isdigit() or int(port) > 65535:
+            known = ", ".join(s.value for s in Scheme)
+            raise LiveError(f"bad live phoneme source {url!r}: expected SCHEME://HOST:PORT, SCHEME one of {known}")
+        try:
+            return cls(scheme, host, int(port))  # type: ignore[arg-type]  # (__post_init__ parses the scheme)
+        except LiveError as exc:
+            raise LiveError(f"bad live phoneme source {url!r}: {exc}") from None
+
+    def __str__(self) -> str:
+        return f"{self.scheme}://{self.host}:{self.port}"
 
 
 @dataclass(frozen=True)
@@ -155,13 +194,13 @@ class LiveAnimator:
 
     Args:
         model: the trained model. keys: key-frames (default: the model's; viseme 0 is always the neutral
-        face). method: transition method. alphabet: phoneme alphabet of the events. gap, rest: silences (see
-        :func:`with_rests`). keep: seconds of past phonemes kept for the transitions. delay: how far the
-        render time runs behind the wall clock (the look-ahead). fade: seconds over which a newly received
-        phoneme's dominance fades in.
+        face). method: transition :class:`.transitions.Method`. alphabet: phoneme alphabet of the events.
+        gap, rest: silences (see :func:`with_rests`). keep: seconds of past phonemes kept for the
+        transitions. delay: how far the render time runs behind the wall clock (the look-ahead). fade:
+        seconds over which a newly received phoneme's dominance fades in.
     """
 
-    def __init__(self, model: Any, *, keys: VisemeKeys | None = None, method: str = "dominance",
+    def __init__(self, model: Any, *, keys: VisemeKeys | None = None, method: Method = Method.DOMINANCE,
                  alphabet: str = "auto", gap: float = 0.25, rest: float = 0.3, keep: float = 1.0,
                  delay: float = 0.1, fade: float = 0.05) -> None:
         self.model = model
@@ -228,7 +267,7 @@ class LiveAnimator:
         centres = np.array([s.centre for s in segs])
         visemes = [self.mapper.viseme(s.phoneme) for s in segs]
         gain = None
-        if self.method == "dominance" and any(now - a < self.fade for _, a in known):  # some still fading in
+        if self.method == Method.DOMINANCE and any(now - a < self.fade for _, a in known):  # some still fading in
             since = np.array([now - arrival.get(id(s), -np.inf) for s in segs])
             gain = envelope(since, 0.0, np.inf, attack=self.fade, release=0.0)  # added silences: 1
         out: np.ndarray = trajectory(self.method, np.array([t]), centres, visemes, self.keys, gain)[0]
@@ -238,25 +277,25 @@ class LiveAnimator:
 class PhonemeReceiver:
     """Receives phoneme events on a URL in its own thread and hands them to ``sink(event, t_recv)``.
 
-    URLs: ``osc://HOST:PORT`` (UDP bind), ``zmq+pull://HOST:PORT`` (bind), ``zmq+sub://HOST:PORT`` (connect).
-    Port 0 binds a free port; :attr:`port` holds the bound one once :attr:`ready` is set.
+    ``source`` (:meth:`LiveSource.parse` of a URL): ``osc`` (UDP bind), ``zmq+pull`` (bind), ``zmq+sub``
+    (connect). Port 0 binds a free port; :attr:`port` holds the bound one once :attr:`ready` is set.
     """
 
-    def __init__(self, url: str, sink: Callable[[PhonemeEvent, float], None]) -> None:
-        scheme, _, rest = url.partition("://")
-        host, _, port = rest.rpartition(":")
-        if scheme not in SCHEMES or not host or not port.isdigit():
-            raise LiveError(f"bad live phoneme source {url!r}: expected osc://HOST:PORT, "
-                            "zmq+pull://HOST:PORT or zmq+sub://HOST:PORT")
-        self.scheme, self.host, self.port = scheme, host, int(port)
+    def __init__(self, source: LiveSource, sink: Callable[[PhonemeEvent, float], None]) -> None:
+        self.scheme, self.host, self.port = source.scheme, source.host, source.port
         self.sink = sink
         self.bad = 0
         self.events = 0
         self.ready = threading.Event()
         self.error: BaseException | None = None
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"phonemes-{scheme}", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=f"phonemes-{source.scheme}", daemon=True)
         self._warned: set[str] = set()
+
+    @property
+    def source(self) -> LiveSource:
+        """Where it receives, with the bound port once :attr:`ready` is set."""
+        return LiveSource(self.scheme, self.host, self.port)
 
     def start(self) -> None:
         self._thread.start()
@@ -281,7 +320,7 @@ class PhonemeReceiver:
 
     def _run(self) -> None:
         try:
-            if self.scheme == "osc":
+            if self.scheme is Scheme.OSC:
                 self._run_osc()
             else:
                 self._run_zmq()
@@ -311,7 +350,7 @@ class PhonemeReceiver:
         import zmq
 
         ctx: zmq.Context = zmq.Context.instance()
-        kind = zmq.PULL if self.scheme == "zmq+pull" else zmq.SUB
+        kind = zmq.PULL if self.scheme is Scheme.ZMQ_PULL else zmq.SUB
         sock = ctx.socket(kind)
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.MAXMSGSIZE, MAX_ZMQ_MESSAGE)  # a larger message is never read
@@ -335,17 +374,18 @@ class PhonemeReceiver:
             sock.close(0)
 
 
-def run_live(model: Any, url: str, publishers: Any, *, rate: float = 25.0, method: str = "dominance",
+def run_live(model: Any, source: LiveSource, publishers: Any, *, rate: float = 25.0,
+             method: Method = Method.DOMINANCE,
              alphabet: str = "auto", delay: float = 0.1, stop: threading.Event | None = None,
              on_ready: Callable[[PhonemeReceiver], None] | None = None) -> int:
-    """Receive phonemes on ``url``, publish a frame every 1/``rate`` s until ``stop`` or Ctrl-C; frames sent.
+    """Receive phonemes from ``source``, publish a frame every 1/``rate`` s until ``stop`` or Ctrl-C; frames sent.
 
     The receiver thread only queues events; this thread renders and publishes (it owns the publishers).
     """
     stop = stop or threading.Event()
     animator = LiveAnimator(model, method=method, alphabet=alphabet, delay=delay)
     inbox: deque[tuple[PhonemeEvent, float]] = deque()
-    receiver = PhonemeReceiver(url, lambda ev, t: inbox.append((ev, t)))
+    receiver = PhonemeReceiver(source, lambda ev, t: inbox.append((ev, t)))
     receiver.start()
     if on_ready is not None:
         on_ready(receiver)

@@ -26,16 +26,30 @@ give FAP 1 (the two visemes that dominate a frame and their blend).
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-METHODS = ("linear", "smooth", "dominance")
+from ..config import choice
 
 
 class TransitionError(ValueError):
     """Inputs a trajectory cannot be built from."""
+
+
+class Method(enum.StrEnum):
+    """A transition method: how the path runs between the key-frames (the CLI's ``--method`` spellings)."""
+
+    LINEAR = "linear"
+    SMOOTH = "smooth"
+    DOMINANCE = "dominance"
+
+
+def parse_method(value: object) -> Method:
+    """``value`` (a method's name) as a :class:`Method`; ``TransitionError`` naming the choices otherwise."""
+    return choice(Method, value, "the transition method", TransitionError)
 
 
 @dataclass(frozen=True)
@@ -233,9 +247,12 @@ def dominance(times: np.ndarray, centres: np.ndarray, keys: np.ndarray, visemes:
     return _dominance_w(t, c, visemes, alpha, theta_ant, theta_car, lead, exponent, table, gain) @ k
 
 
-def weights(method: str, times: np.ndarray, centres: np.ndarray, visemes: Sequence[int],
+def weights(method: Method, times: np.ndarray, centres: np.ndarray, visemes: Sequence[int],
             gain: np.ndarray | None = None) -> np.ndarray:
     """Weights (T, S) of the segments at ``centres`` (S,) with ``visemes`` (S,) for ``method``.
+
+    ``method`` is a :class:`Method` (names from outside are parsed once, by :func:`parse_method`; a member
+    equals its name, so a caller's plain ``"linear"`` still selects it).
 
     ``gain`` (dominance only, see :func:`dominance_weights`): per-segment presence in [0, 1].
     """
@@ -243,13 +260,14 @@ def weights(method: str, times: np.ndarray, centres: np.ndarray, visemes: Sequen
     c = _centres(centres)
     if len(visemes) != c.shape[0]:
         raise TransitionError(f"{len(visemes)} visemes for {c.shape[0]} centres")
-    if method == "linear":
+    if method == Method.LINEAR:
         return bracket_weights(t, c)
-    if method == "smooth":
+    if method == Method.SMOOTH:
         return bracket_weights(t, c, eased=True)
-    if method == "dominance":
+    if method == Method.DOMINANCE:
         return _dominance_w(t, c, visemes, None, None, None, None, 1.0, DEFAULT_DOMINANCE, gain)
-    raise TransitionError(f"unknown transition method {method!r} (expected one of {', '.join(METHODS)})")
+    parse_method(method)  # not a method: the error naming the choices
+    raise AssertionError(f"Method {method!r} has no weights")  # pragma: no cover (a member added above)
 
 
 def catmull_rom(times: np.ndarray, centres: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -282,7 +300,7 @@ def segment_keys(visemes: Sequence[int], viseme_keys: np.ndarray) -> np.ndarray:
     return vk[v]
 
 
-def trajectory(method: str, times: np.ndarray, centres: np.ndarray, visemes: Sequence[int],
+def trajectory(method: Method, times: np.ndarray, centres: np.ndarray, visemes: Sequence[int],
                viseme_keys: np.ndarray, gain: np.ndarray | None = None) -> np.ndarray:
     """Path (T, K) for ``visemes`` (S,) at ``centres`` (S,) through ``viseme_keys`` (15, K)."""
     keys = segment_keys(visemes, viseme_keys)

@@ -121,6 +121,32 @@ def test_expression_and_animate_commands(take, tmp_path: Path) -> None:
     assert main(["animate", "--model", str(mpath)]) == 2
 
 
+def test_animate_method_option_takes_every_method_and_names_them_otherwise(take, tmp_path: Path, capsys) -> None:
+    from visemespace.daemon.speech.transitions import Method
+
+    model, _, segs, _, _ = take
+    mpath, lpath = tmp_path / "m.npz", tmp_path / "l.csv"
+    model.save(mpath)
+    write_csv(segs, lpath)
+    tracks = {}
+    for m in Method:
+        out = tmp_path / f"{m.value}.fap"
+        assert main(["animate", str(lpath), "--model", str(mpath), "--out", str(out), "--method", m.value]) == 0
+        assert f", {m.value}" in capsys.readouterr().out
+        tracks[m] = out.read_text().splitlines()[1:]  # the frames, below the header
+    for m in Method:  # each spelling reaches its own method (the files differ pairwise)
+        assert all(tracks[m] != tracks[o] for o in Method if o is not m), m
+    with pytest.raises(SystemExit) as exc:
+        main(["animate", str(lpath), "--model", str(mpath), "--method", "cubic"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --method: the value must be one of linear, smooth, dominance, got 'cubic'" in err
+    # a bad --live URL is named before the model is read (this model path does not exist)
+    assert main(["animate", "--live", "udp://127.0.0.1:5", "--model", str(tmp_path / "none.npz")]) == 2
+    err = capsys.readouterr().err
+    assert "bad live phoneme source 'udp://127.0.0.1:5': the scheme must be one of osc, zmq+pull, zmq+sub" in err
+
+
 def test_animate_publish_streams_the_frames(take, tmp_path: Path) -> None:
     model = take[0]
     mpath, lpath, cfg = tmp_path / "m.npz", tmp_path / "l.csv", tmp_path / "c.toml"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 import threading
 import time
 from dataclasses import replace
@@ -25,14 +26,16 @@ from visemespace.daemon.speech.labels import Segment
 from visemespace.daemon.speech.live import (
     LiveAnimator,
     LiveError,
+    LiveSource,
     PhonemeEvent,
     PhonemeReceiver,
+    Scheme,
     decode_msgpack,
     decode_osc,
     run_live,
     with_rests,
 )
-from visemespace.daemon.speech.transitions import trajectory
+from visemespace.daemon.speech.transitions import Method, trajectory
 
 
 def _osc(address: str, *args: str | float) -> bytes:
@@ -77,9 +80,66 @@ def test_decode_msgpack_map_array_and_garbage() -> None:
     assert decode_msgpack(msgpack.packb({"phoneme": "m", "start": float("nan"), "duration": 0.1})) == ([], 1)
 
 
-def test_bad_url() -> None:
-    with pytest.raises(LiveError, match="bad live phoneme source"):
-        PhonemeReceiver("udp://127.0.0.1:5", lambda e, t: None)
+def test_source_urls_parse_into_a_scheme_or_fail_naming_the_schemes() -> None:
+    for scheme in Scheme:
+        src = LiveSource.parse(f"{scheme.value}://127.0.0.1:5572")
+        assert src.scheme is scheme and (src.host, src.port) == ("127.0.0.1", 5572)
+        assert str(src) == f"{scheme.value}://127.0.0.1:5572"
+    with pytest.raises(LiveError, match=r"bad live phoneme source 'udp://127.0.0.1:5': the scheme must be one "
+                                        r"of osc, zmq\+pull, zmq\+sub, got 'udp'"):
+        LiveSource.parse("udp://127.0.0.1:5")
+    with pytest.raises(LiveError, match="the scheme must be one of osc, zmq.pull, zmq.sub, got 'OSC'"):
+        LiveSource.parse("OSC://127.0.0.1:5")  # spelt as the CLI spells it, nothing else
+    for bad in ("osc:/127.0.0.1:5", "osc://127.0.0.1", "osc://:5", "zmq+pull://h:port", "osc://h:70000"):
+        with pytest.raises(LiveError, match="expected SCHEME://HOST:PORT, SCHEME one of osc, zmq.pull, zmq.sub"):
+            LiveSource.parse(bad)
+    with pytest.raises(LiveError, match="the scheme must be one of"):
+        LiveSource("tcp", "127.0.0.1", 5)  # type: ignore[arg-type]  # built directly: checked alike
+
+
+def _send_one(scheme: Scheme, port: int, got: list[PhonemeEvent]) -> None:
+    """Send ``m`` to a receiver of ``scheme`` on ``port`` until it arrives (a SUB joins a PUB late)."""
+    payload = msgpack.packb({"phoneme": "m", "start": 0.0, "duration": 0.125})  # exact in OSC's float32
+    ctx: zmq.Context = zmq.Context.instance()
+    if scheme is Scheme.OSC:
+        SimpleUDPClient("127.0.0.1", port).send_message("/visemespace/phoneme", ["m", 0.0, 0.125])
+        wait_until(lambda: got)
+        return
+    sock = ctx.socket(zmq.PUSH if scheme is Scheme.ZMQ_PULL else zmq.PUB)
+    sock.setsockopt(zmq.LINGER, 0)
+    try:
+        if scheme is Scheme.ZMQ_PULL:
+            sock.connect(f"tcp://127.0.0.1:{port}")
+            sock.send(payload)
+            wait_until(lambda: got)
+        else:
+            sock.bind(f"tcp://127.0.0.1:{port}")
+
+            def arrived() -> bool:
+                sock.send_multipart([b"phonemes", payload])
+                return bool(got)
+
+            wait_until(arrived)
+    finally:
+        sock.close(0)
+
+
+@pytest.mark.parametrize("scheme", list(Scheme))
+def test_every_scheme_receives_phonemes(scheme: Scheme) -> None:
+    port = 0
+    if scheme is Scheme.ZMQ_SUB:  # the receiver connects: the sender's PUB needs a known port
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+    got: list[PhonemeEvent] = []
+    rec = PhonemeReceiver(LiveSource.parse(f"{scheme.value}://127.0.0.1:{port}"), lambda e, t: got.append(e))
+    rec.start()
+    try:
+        assert rec.source.scheme is scheme and (rec.source.port > 0)
+        _send_one(scheme, rec.port, got)
+    finally:
+        rec.stop()
+    assert got[0] == PhonemeEvent("m", 0.0, 0.125) and rec.bad == 0
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +168,7 @@ def test_animator_matches_the_offline_trajectory(model: Model) -> None:
     visemes = [anim.mapper.viseme(s.phoneme) for s in full]
     # once the events are known and faded in (render time t_recv - delay + fade), the offline path
     ts = t_recv - anim.delay + anim.fade + np.linspace(0.0, 1.35, 31)
-    expected = trajectory("dominance", ts, np.array([s.centre for s in full]), visemes, keys)
+    expected = trajectory(Method.DOMINANCE, ts, np.array([s.centre for s in full]), visemes, keys)
     got = np.array([anim.frame(t) for t in ts])
     np.testing.assert_allclose(got, expected, atol=1e-12)
     e0 = neutral_coordinates(model)
@@ -158,7 +218,7 @@ def test_osc_phonemes_drive_the_published_stream(model: Model) -> None:
     sub.connect(pubs.endpoint)
     stop = threading.Event()
     ready: list[PhonemeReceiver] = []
-    worker = threading.Thread(target=run_live, args=(model, "osc://127.0.0.1:0", pubs),
+    worker = threading.Thread(target=run_live, args=(model, LiveSource.parse("osc://127.0.0.1:0"), pubs),
                               kwargs={"rate": 50.0, "stop": stop, "on_ready": ready.append,
                                       "alphabet": "sampa", "delay": 0.05})
     worker.start()
@@ -199,7 +259,7 @@ def test_osc_phonemes_drive_the_published_stream(model: Model) -> None:
 
 def test_zmq_pull_receiver(tmp_path: Path) -> None:
     got: list[PhonemeEvent] = []
-    rec = PhonemeReceiver("zmq+pull://127.0.0.1:0", lambda e, t: got.append(e))
+    rec = PhonemeReceiver(LiveSource.parse("zmq+pull://127.0.0.1:0"), lambda e, t: got.append(e))
     rec.start()
     ctx: zmq.Context = zmq.Context.instance()
     push = ctx.socket(zmq.PUSH)

@@ -17,6 +17,7 @@ from visemespace.daemon.core.train import train
 from visemespace.daemon.speech.animate import animate, marker_baseline
 from visemespace.daemon.speech.keyframes import VisemeKeys, default_keyframes, model_keyframes
 from visemespace.daemon.speech.labels import parse_csv
+from visemespace.daemon.speech.transitions import Method
 from visemespace.drivers.recordings import load_recording
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -77,8 +78,8 @@ def test_default_key_frames_are_physically_plausible(model: Model) -> None:
     assert abs(gap[0]) < 1.0 and abs(jaw[0]) < 1.0               # viseme 0: the neutral face (PCA residual)
 
 
-@pytest.mark.parametrize("method", ["linear", "smooth", "dominance"])
-def test_trajectories_close_the_lips_at_each_bilabial(model: Model, method: str) -> None:
+@pytest.mark.parametrize("method", list(Method))
+def test_trajectories_close_the_lips_at_each_bilabial(model: Model, method: Method) -> None:
     segs = parse_csv(LABELS)
     anim = animate(model, segs, method=method, rate=100.0)
     m = _measures(model, model.faces(anim.pcs))
@@ -101,7 +102,7 @@ def test_trajectories_close_the_lips_at_each_bilabial(model: Model, method: str)
 
 def test_marker_space_baseline_matches_at_the_key_frames(model: Model) -> None:
     segs = parse_csv(LABELS)
-    anim = animate(model, segs, method="linear", rate=100.0)
+    anim = animate(model, segs, method=Method.LINEAR, rate=100.0)
     keys = model_keyframes(model).keys
     t = anim.centres
     markers, faps = marker_baseline(model, t, anim.centres, anim.visemes, keys)
@@ -141,11 +142,12 @@ def test_speak_on_the_animface_model_closes_the_lips_at_each_bilabial(model: Mod
 
 
 def test_transition_comparison_figures(model: Model, tmp_path: Path) -> None:
-    from visemespace.daemon.speech.compare import compare, plot, table
+    from visemespace.daemon.speech.compare import COMPARED, Baseline, compare, plot, table
 
     segs = parse_csv(LABELS)
     results = compare(model, segs, rate=100.0)
-    assert list(results) == ["linear", "smooth", "dominance", "marker spline"]
+    assert list(results) == [*Method, Baseline.MARKER_SPLINE] == list(COMPARED)
+    assert list(results) == ["linear", "smooth", "dominance", "marker spline"]  # the table's row names
     for name in ("linear", "smooth", "marker spline"):
         assert results[name]["hit_fap"] < 1e-6 and results[name]["hit_mm"] < 1e-9  # through every key-frame
     assert results["dominance"]["hit_fap"] > 1.0                                   # coarticulation: it blends
@@ -172,8 +174,8 @@ def test_dominance_with_anticipation_is_no_jerkier_than_before(model: Model) -> 
     assert r["bilabial_gap_mm"] < -2.0
 
 
-@pytest.mark.parametrize("method", ["linear", "smooth", "dominance"])
-def test_speech_starts_and_ends_at_the_neutral_face(model: Model, method: str) -> None:
+@pytest.mark.parametrize("method", list(Method))
+def test_speech_starts_and_ends_at_the_neutral_face(model: Model, method: Method) -> None:
     from visemespace.daemon.speech.keyframes import neutral_coordinates, speech_keys
 
     e0 = neutral_coordinates(model)
@@ -202,7 +204,7 @@ def test_speech_starts_and_ends_at_the_neutral_face(model: Model, method: str) -
 
 def test_lips_are_closed_at_the_acoustic_onset_of_each_bilabial(model: Model) -> None:
     segs = parse_csv(LABELS)
-    anim = animate(model, segs, method="dominance", rate=200.0)
+    anim = animate(model, segs, method=Method.DOMINANCE, rate=200.0)
     gap = _measures(model, model.faces(anim.pcs))["gap"]
     for s, v in zip(segs, anim.visemes, strict=True):
         if v == 1:

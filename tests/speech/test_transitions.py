@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from visemespace.daemon.speech.transitions import (
+    Method,
     TransitionError,
     catmull_rom,
     dominance,
@@ -17,6 +18,7 @@ from visemespace.daemon.speech.transitions import (
     frame_times,
     linear,
     max_step,
+    parse_method,
     rms_jerk,
     smooth,
     trajectory,
@@ -86,7 +88,7 @@ def test_strong_narrow_bilabial_reaches_its_target_between_vowels() -> None:
     keys[1] = [-2.0, 0.0]
     centres = np.array([0.0, 0.08, 0.16])
     visemes = [10, 1, 10]
-    out = trajectory("dominance", centres, centres, visemes, keys)
+    out = trajectory(Method.DOMINANCE, centres, centres, visemes, keys)
     assert out[1, 0] < 0.0  # at the bilabial's centre the lips are past the neutral closure
     weak = dominance(centres, centres, keys[visemes], alpha=np.ones(3), theta_ant=np.full(3, 8.0),
                      theta_car=np.full(3, 8.0))
@@ -98,13 +100,13 @@ def test_dominance_anticipates_rounding_earlier_than_it_carries_over() -> None:
     keys[14] = [1.0]  # U
     c = np.array([0.0, 0.5, 1.0])
     t = np.array([0.5 - 0.15, 0.5 + 0.15])
-    out = trajectory("dominance", t, c, [0, 14, 0], keys)
+    out = trajectory(Method.DOMINANCE, t, c, [0, 14, 0], keys)
     assert out[0, 0] > out[1, 0]  # theta_anticipatory < theta_carryover for rounded vowels
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(0, 10_000), st.sampled_from(["linear", "smooth", "dominance"]))
-def test_paths_stay_in_the_convex_hull_of_the_key_frames(seed: int, method: str) -> None:
+@given(st.integers(0, 10_000), st.sampled_from(list(Method)))
+def test_paths_stay_in_the_convex_hull_of_the_key_frames(seed: int, method: Method) -> None:
     rng = np.random.default_rng(seed)
     s = int(rng.integers(1, 12))
     centres = np.cumsum(rng.uniform(0.02, 0.3, s))
@@ -126,8 +128,9 @@ def test_bad_inputs() -> None:
         linear(np.zeros(3), np.zeros(2), np.zeros((3, 2)))
     with pytest.raises(TransitionError, match="no key-frames"):
         smooth(np.zeros(3), np.zeros(0), np.zeros((0, 2)))
-    with pytest.raises(TransitionError, match="unknown transition method"):
-        trajectory("cubic", np.zeros(2), np.zeros(1), [1], np.zeros((15, 2)))
+    with pytest.raises(TransitionError, match="transition method must be one of linear, smooth, dominance, "
+                                              "got 'cubic'"):
+        trajectory("cubic", np.zeros(2), np.zeros(1), [1], np.zeros((15, 2)))  # type: ignore[arg-type]
     with pytest.raises(TransitionError, match="frame rate"):
         frame_times(1.0, 0.0)
     with pytest.raises(TransitionError, match="magnitudes"):
@@ -144,7 +147,7 @@ def _path(context: list[tuple[int, float]], keys: np.ndarray, rate: float = 1000
         t0 += d
     centres = np.array([(a + b) / 2 for a, b in spans])
     t = np.arange(0.0, t0, 1.0 / rate)
-    return t, trajectory("dominance", t, centres, [v for v, _ in context], keys)[:, 0], spans
+    return t, trajectory(Method.DOMINANCE, t, centres, [v for v, _ in context], keys)[:, 0], spans
 
 
 def _onset(t: np.ndarray, path: np.ndarray, start: float, end: float, fraction: float) -> float:
@@ -225,8 +228,8 @@ def test_gain_removes_a_segment_exactly_and_zero_gain_everywhere_is_an_error() -
         dominance_weights(t, centres, np.ones(3), np.ones(3), np.ones(3), gain=np.zeros(3))
 
 
-@pytest.mark.parametrize("method", ["linear", "smooth", "dominance"])
-def test_every_method_is_a_weighting_of_the_key_frames(method: str) -> None:
+@pytest.mark.parametrize("method", list(Method))
+def test_every_method_is_a_weighting_of_the_key_frames(method: Method) -> None:
     centres, keys = _sequence(5)
     visemes = list(range(1, 9))
     t = frame_times(centres[-1] + 0.2, 50.0)
@@ -244,3 +247,24 @@ def test_viseme_blend_names_the_two_heaviest_visemes() -> None:
     # the heaviest segment's viseme, then the heaviest segment of another viseme; row 2: only p/b/m;
     # row 3: A: (0.5) over a p/b/m segment (0.25), although the two p/b/m segments add up to as much
     np.testing.assert_array_equal(out, [[1, 10, 49], [1, 10, 56], [1, 1, 63], [10, 1, 42]])
+
+
+def test_methods_parse_from_their_names_and_nothing_else() -> None:
+    assert [m.value for m in Method] == ["linear", "smooth", "dominance"]  # the CLI's --method spellings
+    for m in Method:
+        assert parse_method(m.value) is m and parse_method(m) is m
+    for bad in ("cubic", "Linear", "", None, 1):
+        with pytest.raises(TransitionError, match=f"the transition method must be one of linear, smooth, "
+                                                  f"dominance, got {bad!r}"):
+            parse_method(bad)
+
+
+def test_the_methods_differ() -> None:
+    """Each member selects its own weighting: none is an alias of another."""
+    t = np.linspace(0.0, 1.0, 41)
+    centres, visemes = np.array([0.1, 0.5, 0.9]), [1, 10, 14]
+    w = {m: weights(m, t, centres, visemes) for m in Method}
+    for a in Method:
+        for b in Method:
+            if a is not b:
+                assert np.abs(w[a] - w[b]).max() > 0.05, (a, b)

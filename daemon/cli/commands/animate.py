@@ -14,7 +14,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ...speech.live import LiveSource
+from ...speech.transitions import Method
 from ..errors import UsageError
+from ..options import enum_type
 
 log = logging.getLogger(__name__)
 
@@ -27,7 +30,7 @@ def add_output_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", help="write the animation as a .fap file")
     parser.add_argument("--csv", nargs="?", const=True, default=None, metavar="FILE",
                         help="also write frame,time_s,viseme,fap_N... as CSV (default name: --out with .csv)")
-    parser.add_argument("--method", default="dominance", choices=("linear", "smooth", "dominance"),
+    parser.add_argument("--method", default=Method.DOMINANCE, type=enum_type(Method), choices=list(Method),
                         help="transition between key-frames (default dominance: Cohen-Massaro)")
     parser.add_argument("--rate", type=float, default=25.0, help="frames per second (default 25)")
     parser.add_argument("--expression", action="append", default=[], metavar="NAME[:I][@S-E]",
@@ -147,11 +150,12 @@ def run(args: argparse.Namespace) -> int:
         from ..preview import check_preview_path
 
         check_preview_path(args.preview)
-    model = Model.load(args.model)
     if args.live:
         if args.labels:
             raise UsageError("give either LABELS or --live URL, not both")
-        return run_live_command(args, model)
+        source = LiveSource.parse(args.live)  # a bad URL fails before the model is loaded
+        return run_live_command(args, Model.load(args.model), source)
+    model = Model.load(args.model)
     if not args.labels:
         raise UsageError("give a LABELS file, or --live URL for live phoneme events")
     segments = load_labels(args.labels, tier=args.tier)
@@ -162,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_live_command(args: argparse.Namespace, model: Any) -> int:
+def run_live_command(args: argparse.Namespace, model: Any, source: LiveSource) -> int:
     """``animate --live URL``: publish until Ctrl-C."""
     import zmq
 
@@ -174,12 +178,12 @@ def run_live_command(args: argparse.Namespace, model: Any) -> int:
     pubs = Publishers(config, model.fap_map.numbers, fps=args.rate, context=zmq.Context.instance(), model=model)
 
     def ready(receiver: PhonemeReceiver) -> None:
-        print(f"listening for phonemes on {receiver.scheme}://{receiver.host}:{receiver.port}; publishing "
+        print(f"listening for phonemes on {receiver.source}; publishing "
               f"on {pubs.endpoint or 'the configured outputs'} at {args.rate:g} fps (Ctrl-C stops)",
               file=sys.stderr)
 
     try:
-        sent = run_live(model, args.live, pubs, rate=args.rate, method=args.method, alphabet=args.alphabet,
+        sent = run_live(model, source, pubs, rate=args.rate, method=args.method, alphabet=args.alphabet,
                         delay=args.delay, on_ready=ready)
     finally:
         pubs.close()
