@@ -9,6 +9,11 @@ FAP whose values have always equalled its outer-lip twin's (the layout has no in
 from one marker) shares its row (``4/51``). When nothing arrives the block says so. Rows that do not fit are
 counted in a last line. Each endpoint is read by its own :class:`Follower` thread. When the output is not a
 terminal only the final summary is printed (``--once`` prints one view).
+
+With ``curve`` keys (a :class:`~visemespace.daemon.publish.curve.CurveClient`) every endpoint is subscribed
+to as a CURVE client. The subscribers watch their handshakes, so a daemon that refuses this client (key not
+allowed, wrong server key, CURVE on one side only) is named as the reason nothing arrives, in the view and
+in a line before the summary.
 """
 
 from __future__ import annotations
@@ -28,7 +33,8 @@ import numpy as np
 import zmq
 
 from ..core.fap import FAP_NAMES, FAP_TABLE, INNER_FROM_OUTER
-from .subscriber import FapFrame, StatusMessage, Subscriber
+from ..publish.curve import CurveClient
+from .subscriber import FapFrame, Refusal, StatusMessage, Subscriber
 
 log = logging.getLogger(__name__)
 
@@ -71,27 +77,31 @@ class Follower(threading.Thread):
     """Reads one endpoint in its own thread (the :class:`Subscriber` lives and dies in it) and hands each
     message to ``deliver(msg)``, and ``deliver(None)`` after each ``idle`` seconds without one.
 
-    ``missed`` is the subscriber's count of frames lost (``seq`` jumps); ``error`` the exception that ended
-    the thread, if any (also logged).
+    ``missed`` is the subscriber's count of frames lost (``seq`` jumps); ``refusal`` why the daemon refused
+    the latest handshake (None once one succeeds); ``error`` the exception that ended the thread, if any
+    (also logged). ``curve``: the client's CURVE keys.
     """
 
     def __init__(self, endpoint: str, deliver: Callable[[Message | None], None], *, context: zmq.Context,
-                 idle: float = 0.1) -> None:
+                 idle: float = 0.1, curve: CurveClient | None = None) -> None:
         super().__init__(name=f"visemespace-follow {endpoint}", daemon=True)
         self.endpoint = endpoint
         self.context = context
         self.deliver = deliver
         self.idle = idle
+        self.curve = curve
         self.missed = 0
+        self.refusal: Refusal | None = None
         self.error: BaseException | None = None
         self._stop_event = threading.Event()
 
     def run(self) -> None:
         try:
-            with Subscriber(self.endpoint, context=self.context) as sub:
+            with Subscriber(self.endpoint, context=self.context, curve=self.curve, watch_handshakes=True) as sub:
                 while not self._stop_event.is_set():
                     msg = sub.recv(timeout=self.idle)
                     self.missed = sub.stats.missed
+                    self.refusal = sub.stats.refusal
                     self.deliver(msg)
         except Exception as exc:  # the thread must not die quietly
             self.error = exc
@@ -111,11 +121,28 @@ TWINS: tuple[tuple[int, int], ...] = tuple(
 NOTHING_AFTER = 1.0  # s without a frame before the block says nothing arrives
 
 
-class ListenView:
-    """Keeps what one endpoint's block shows; :meth:`render` gives its lines."""
+def explain(refusal: Refusal, curve: bool) -> str:
+    """What a refused handshake means for a subscriber (``curve``: whether it has CURVE keys)."""
+    if refusal is Refusal.NOT_ALLOWED:
+        return ("the daemon refused this client's CURVE key: its public key is not in the daemon's "
+                "curve_allowed folder")
+    if refusal is Refusal.MECHANISM:
+        if curve:
+            return "the daemon does not use CURVE but this client does (leave out --server-key/--client-key)"
+        return "the daemon uses CURVE: give --server-key (its server.key) and --client-key (a NAME.key_secret)"
+    if refusal is Refusal.FAILED:
+        return "the CURVE handshake failed: --server-key must be this daemon's server.key"
+    return "the handshake failed with a ZMTP protocol error: is this a visemespace PUB endpoint?"
 
-    def __init__(self, endpoint: str) -> None:
+
+class ListenView:
+    """Keeps what one endpoint's block shows; :meth:`render` gives its lines. ``curve``: whether its
+    subscriber has CURVE keys; ``refusal``: why the daemon refused the latest handshake (set by the caller)."""
+
+    def __init__(self, endpoint: str, curve: bool = False) -> None:
         self.endpoint = endpoint
+        self.curve = curve
+        self.refusal: Refusal | None = None
         self.started = time.monotonic()
         self.frames = 0
         self.latest: FapFrame | None = None
@@ -187,6 +214,8 @@ class ListenView:
         idle = now - (last if last is not None else self.started)
         if idle < NOTHING_AFTER:
             return None
+        if self.refusal is not None:
+            return f"nothing received for {idle:.0f} s: {explain(self.refusal, self.curve)}"
         status_fresh = self.last_status_at is not None and now - self.last_status_at < 3.0
         if status_fresh:
             src = (self.status or {}).get("source") or {}
@@ -266,6 +295,7 @@ def listen(
     redraw_hz: float = 10.0,
     size: tuple[int, int] | None = None,
     context: zmq.Context | None = None,
+    curve: CurveClient | None = None,
 ) -> Summary:
     """Show the stream of one endpoint or several (one block each) until every endpoint gave ``frames``
     frames, ``seconds`` seconds passed, one frame each (``once``), or Ctrl-C.
@@ -275,16 +305,17 @@ def listen(
         ansi: redraw in place (default: when ``out`` is a terminal).
         size: (columns, lines) of the screen (default: the terminal's, else 80 x 24).
         context: the ZeroMQ context of the subscribers (default: the process's shared instance, as the CLI).
+        curve: the client's CURVE keys, used for every endpoint (for daemons with CURVE on).
     Returns:
         the :class:`Summary` over all endpoints (printed as the last line; one line per endpoint before it
-        when there are several).
+        when there are several, and one per endpoint whose daemon refused the handshake and sent nothing).
     """
     names = [endpoints] if isinstance(endpoints, str) else list(endpoints)
     if not names:
         raise ValueError("listen needs at least one endpoint")
     stream = out or sys.stdout
     live = stream.isatty() if ansi is None else ansi
-    views = [ListenView(e) for e in names]
+    views = [ListenView(e, curve is not None) for e in names]
     inbox: queue.Queue[tuple[int, Message]] = queue.Queue()
 
     def deliver_to(i: int) -> Callable[[Message | None], None]:
@@ -294,7 +325,7 @@ def listen(
         return deliver
 
     ctx = context if context is not None else zmq.Context.instance()
-    followers = [Follower(e, deliver_to(i), context=ctx) for i, e in enumerate(names)]
+    followers = [Follower(e, deliver_to(i), context=ctx, curve=curve) for i, e in enumerate(names)]
     if once:
         frames = 1
     period = 1.0 / redraw_hz
@@ -307,6 +338,8 @@ def listen(
     try:
         while True:
             now = time.monotonic()
+            for v, f in zip(views, followers, strict=True):
+                v.refusal = f.refusal
             if deadline is not None and now >= deadline:
                 break
             if frames is not None and all(v.frames >= frames for v in views):
@@ -341,6 +374,9 @@ def listen(
     if once and not live and any(v.latest is not None for v in views):
         cols, rows = size or (80, 24)
         stream.write(screen(views, missed, rows - 1, cols))
+    for v, f in zip(views, followers, strict=True):
+        if f.refusal is not None and not v.frames:
+            stream.write(f"{v.endpoint}: nothing received: {explain(f.refusal, curve is not None)}\n")
     summaries = [v.summary(m) for v, m in zip(views, missed, strict=True)]
     if len(views) > 1:
         for v, s in zip(views, summaries, strict=True):

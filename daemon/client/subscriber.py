@@ -19,14 +19,19 @@ cannot see them). ``seq`` is the source's frame number, so it goes back when the
 A message larger than ``max_message`` bytes is never read (``ZMQ_MAXMSGSIZE``): ZeroMQ ends that
 connection as a protocol error and does not connect again, so a publisher that sends one is cut off (no
 memory is spent on it; the subscriber then sees no messages, and a new one connects afresh).
-With ``curve`` keys the subscriber talks to a CURVE daemon.
+With ``curve`` keys the subscriber talks to a CURVE daemon. A refused subscriber receives nothing, which by
+itself looks like a daemon that is not there; with ``watch_handshakes`` the subscriber reads its socket's
+monitor events and counts each failed handshake in ``stats.refused``, with the latest reason (a
+:class:`Refusal`) in ``stats.refusal`` (cleared by a handshake that succeeds).
 
 Thread safety: create, use and close a :class:`Subscriber` in one thread.
 """
 
 from __future__ import annotations
 
+import enum
 import logging
+import struct
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -71,6 +76,32 @@ class StatusMessage:
     received: float
 
 
+class Refusal(enum.StrEnum):
+    """Why a handshake with the daemon's socket failed, from the SUB socket's monitor events."""
+
+    NOT_ALLOWED = "not-allowed"  # the daemon's ZAP handler said no: this client's key is not on its allow-list
+    MECHANISM = "mechanism"      # one side uses CURVE, the other does not
+    FAILED = "failed"            # the CURVE handshake failed without detail (most often: the wrong server key)
+    PROTOCOL = "protocol"        # another ZMTP protocol error
+
+
+#: the monitor events a subscriber that watches its handshakes reads
+_HANDSHAKE_EVENTS = (zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+                     | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
+
+
+def refusal_of(event: int, value: int) -> Refusal | None:
+    """The :class:`Refusal` a monitor event (its ``event`` and ``value`` fields) reports, None for others."""
+    if event == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+        return Refusal.NOT_ALLOWED
+    if event == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL:
+        mismatch = value == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH
+        return Refusal.MECHANISM if mismatch else Refusal.PROTOCOL
+    if event == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL:
+        return Refusal.FAILED
+    return None
+
+
 @dataclass
 class SubscriberStats:
     frames: int = 0
@@ -80,6 +111,9 @@ class SubscriberStats:
     gaps: int = 0
     restarts: int = 0
     last_seq: int | None = None
+    #: failed handshakes (only counted with ``watch_handshakes``) and the latest one's reason
+    refused: int = 0
+    refusal: Refusal | None = None
     extra: dict[str, int] = field(default_factory=dict)
 
 
@@ -119,13 +153,16 @@ class Subscriber:
         context: the ZeroMQ context the socket is made in (the CLI passes ``zmq.Context.instance()``).
         max_message: ZMQ_MAXMSGSIZE in bytes (a larger message is never read).
         curve: the client's CURVE keys (for a daemon with ``curve_secret_key`` set).
+        watch_handshakes: read the socket's handshake events (``stats.refused``, ``stats.refusal``).
     """
 
     def __init__(self, endpoint: str = DEFAULT_ENDPOINT, *, context: zmq.Context,
                  topics: tuple[str, ...] = (TOPIC_FAP.decode(), TOPIC_STATUS.decode()), rcvhwm: int = 10000,
-                 rcvbuf: int = 0, max_message: int = MAX_MESSAGE, curve: CurveClient | None = None) -> None:
+                 rcvbuf: int = 0, max_message: int = MAX_MESSAGE, curve: CurveClient | None = None,
+                 watch_handshakes: bool = False) -> None:
         self.endpoint = endpoint
         self._sock = context.socket(zmq.SUB)
+        self._monitor: zmq.Socket | None = None
         self._sock.setsockopt(zmq.LINGER, 0)
         self._sock.setsockopt(zmq.RCVHWM, rcvhwm)
         self._sock.setsockopt(zmq.MAXMSGSIZE, max_message)
@@ -135,16 +172,37 @@ class Subscriber:
             self._sock.setsockopt(zmq.RCVBUF, rcvbuf)
         for t in topics:
             self._sock.setsockopt(zmq.SUBSCRIBE, t.encode())
+        if watch_handshakes:  # before connecting, so the first handshake is seen
+            self._monitor = self._sock.get_monitor_socket(_HANDSHAKE_EVENTS)
         self._sock.connect(endpoint)
         self.stats = SubscriberStats()
+
+    def _read_handshakes(self) -> None:
+        """Count the handshake events queued on the monitor socket (non-blocking)."""
+        mon = self._monitor
+        while mon is not None and mon.poll(0):
+            parts = mon.recv_multipart()
+            if len(parts) != 2 or len(parts[0]) != 6:  # libzmq's format: u16 event, u32 value; endpoint
+                continue
+            event, value = struct.unpack("=HI", parts[0])
+            why = refusal_of(event, value)
+            if why is None:
+                self.stats.refusal = None  # a handshake succeeded
+                continue
+            if why != self.stats.refusal:
+                log.warning("the handshake with %s failed: %s", self.endpoint, why)
+            self.stats.refused += 1
+            self.stats.refusal = why
 
     def recv(self, timeout: float | None = None) -> FapFrame | StatusMessage | None:
         """The next message, or None after ``timeout`` seconds (None: wait forever). Bad ones are
         counted in ``stats.bad`` and skipped."""
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
+            self._read_handshakes()
             wait = None if deadline is None else max(0, int((deadline - time.monotonic()) * 1000))
             if not self._sock.poll(wait):
+                self._read_handshakes()
                 return None
             parts = self._sock.recv_multipart()
             now = time.time()
@@ -178,6 +236,9 @@ class Subscriber:
                 yield msg
 
     def close(self) -> None:
+        if self._monitor is not None:
+            self._sock.disable_monitor()
+            self._monitor.close(0)
         self._sock.close(0)
 
     def __enter__(self) -> Subscriber:

@@ -168,3 +168,106 @@ def test_example_configs_bind_loopback() -> None:
         assert is_local(cfg.zmq.endpoint) and is_local(cfg.control.endpoint), p
         if cfg.source.url.startswith("osc://"):  # the one source that binds
             assert cfg.source.url.startswith("osc://127.0.0.1:"), p
+
+
+# --- visemespace listen as a CURVE client --------------------------------------------------------------------
+def _listen(endpoint: str, *flags: str) -> tuple[int, float]:
+    """Run ``visemespace listen ENDPOINT --no-ansi FLAGS``; (exit status, seconds it took)."""
+    t0 = time.monotonic()
+    status = main(["listen", endpoint, "--no-ansi", *flags])
+    return status, time.monotonic() - t0
+
+
+def test_listen_with_the_right_keys_receives_the_stream(service: Service, keys: Path, capsys) -> None:
+    k = keys / "keys"
+    status, _ = _listen(service.endpoints["zmq"], "--frames", "30", "--timeout", "30", "--server-key",
+                        str(k / "server.key"), "--client-key", str(k / "clients" / "renderer.key_secret"))
+    out = capsys.readouterr().out
+    assert status == 0, out
+    assert out.splitlines()[-1].startswith("frames 30 in"), out
+    assert "nothing received" not in out
+
+
+@pytest.mark.parametrize("case", ["stranger", "wrong server key", "no keys"])
+def test_listen_with_wrong_keys_gets_nothing_and_says_why(service: Service, keys: Path, capsys,
+                                                          case: str) -> None:
+    k, stranger = keys / "keys", keys / "stranger"
+    flags, why = {
+        "stranger": (["--server-key", str(k / "server.key"),
+                      "--client-key", str(stranger / "stranger.key_secret")],
+                     "the daemon refused this client's CURVE key: its public key is not in the daemon's "
+                     "curve_allowed folder"),
+        "wrong server key": (["--server-key", str(stranger / "stranger.key"),
+                              "--client-key", str(k / "clients" / "renderer.key_secret")],
+                             "the CURVE handshake failed: --server-key must be this daemon's server.key"),
+        "no keys": ([], "the daemon uses CURVE: give --server-key (its server.key) and --client-key (a "
+                        "NAME.key_secret)"),
+    }[case]
+    ep = service.endpoints["zmq"]
+    status, took = _listen(ep, "--once", "--timeout", "3", *flags)
+    out = capsys.readouterr().out
+    assert status == 1, out
+    assert took < 30.0  # it gives up after --timeout (3 s), it does not hang
+    lines = out.splitlines()
+    assert lines[-2] == f"{ep}: nothing received: {why}", out
+    assert lines[-1].startswith("frames 0 in"), out
+
+
+def test_listen_with_keys_against_a_daemon_without_curve_says_so(zmq_ctx, keys: Path, capsys) -> None:
+    k = keys / "keys"
+    pub = zmq_ctx.socket(zmq.PUB)  # a plain PUB (no CURVE) standing in for a daemon without it
+    pub.setsockopt(zmq.LINGER, 0)
+    try:
+        port = pub.bind_to_random_port("tcp://127.0.0.1")
+        status, _ = _listen(f"tcp://127.0.0.1:{port}", "--once", "--timeout", "2",
+                            "--server-key", str(k / "server.key"),
+                            "--client-key", str(k / "clients" / "renderer.key_secret"))
+    finally:
+        pub.close(0)
+    out = capsys.readouterr().out
+    assert status == 1
+    assert "nothing received: the daemon does not use CURVE but this client does" in out
+
+
+def test_listen_key_files_that_cannot_be_used_are_one_clear_error(keys: Path, tmp_path: Path, capsys) -> None:
+    k = keys / "keys"
+    server, client = str(k / "server.key"), str(k / "clients" / "renderer.key_secret")
+    garbage = tmp_path / "garbage.key"
+    garbage.write_text("not a certificate\n")
+    short = tmp_path / "short.key_secret"
+    short.write_text('curve\n    public-key = "abc"\n    secret-key = "def"\n')
+    cases = [
+        (["--server-key", server], "--server-key and --client-key go together"),
+        (["--client-key", client], "--server-key and --client-key go together"),
+        (["--server-key", str(tmp_path / "none.key"), "--client-key", client],
+         f"cannot read CURVE key file {tmp_path / 'none.key'}"),
+        (["--server-key", server, "--client-key", str(k / "clients" / "renderer.key")],
+         f"{k / 'clients' / 'renderer.key'} holds no secret key (use the NAME.key_secret file)"),
+        (["--server-key", str(garbage), "--client-key", client], f"cannot read CURVE key file {garbage}"),
+        (["--server-key", server, "--client-key", str(short)],
+         f"{short}: not a CURVE key file (a key is 40 Z85 characters)"),
+    ]
+    for flags, message in cases:
+        status, took = _listen("tcp://127.0.0.1:1", "--once", "--timeout", "30", *flags)
+        err = capsys.readouterr().err
+        assert status == 2 and took < 10.0, (flags, err)  # refused at once: nothing connects
+        assert err.startswith("visemespace listen: error: ") and message in err, (flags, err)
+
+
+def test_each_failed_handshake_event_has_its_refusal_and_words() -> None:
+    from visemespace.daemon.client.listen import ListenView, explain
+    from visemespace.daemon.client.subscriber import Refusal, refusal_of
+
+    assert refusal_of(zmq.EVENT_HANDSHAKE_FAILED_AUTH, 400) is Refusal.NOT_ALLOWED
+    assert refusal_of(zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL, 0) is Refusal.FAILED
+    assert refusal_of(zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL,
+                      zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH) is Refusal.MECHANISM
+    assert refusal_of(zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL, zmq.PROTOCOL_ERROR_ZMTP_UNEXPECTED_COMMAND) \
+        is Refusal.PROTOCOL
+    assert refusal_of(zmq.EVENT_HANDSHAKE_SUCCEEDED, 0) is None
+    words = {explain(r, c) for r in Refusal for c in (False, True)}
+    assert len(words) == len(Refusal) + 1  # every reason its own words; MECHANISM depends on our side
+    view = ListenView("tcp://x", curve=True)
+    view.started -= 5.0
+    view.refusal = Refusal.NOT_ALLOWED
+    assert view.quiet() == f"nothing received for 5 s: {explain(Refusal.NOT_ALLOWED, True)}"

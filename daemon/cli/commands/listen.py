@@ -1,10 +1,14 @@
-"""``visemespace listen [ENDPOINT ...]``: a live terminal view of one or several daemons' FAP streams."""
+"""``visemespace listen [ENDPOINT ...]``: a live terminal view of one or several daemons' FAP streams.
+
+``--server-key FILE --client-key FILE`` subscribe as a CURVE client (the same keys for every endpoint).
+"""
 
 from __future__ import annotations
 
 import argparse
 
 from ...client.subscriber import DEFAULT_ENDPOINT
+from ..options import add_curve_arguments, curve_client
 
 HELP = ("show the live FAP stream of one or more daemons (bars, frame rate, drops, latency); "
         "--frames/--seconds/--once for scripts")
@@ -21,6 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="exit with status 1 if no frame at all arrives within S seconds "
                              "(default: 10 with --once/--frames, else wait)")
     parser.add_argument("--no-ansi", action="store_true", help="never redraw in place (only the summary)")
+    add_curve_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -30,9 +35,10 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--frames must be at least 1")
     if args.seconds is not None and args.seconds <= 0:
         raise ValueError("--seconds must be positive")
+    curve = curve_client(args)  # a bad key file fails here, before anything connects
     timeout = args.timeout
     if timeout is None and (args.once or args.frames is not None):
         timeout = 10.0
     summary = listen(args.endpoints, once=args.once, frames=args.frames, seconds=args.seconds, timeout=timeout,
-                     ansi=False if args.no_ansi else None)
+                     ansi=False if args.no_ansi else None, curve=curve)
     return 0 if summary.frames else 1
