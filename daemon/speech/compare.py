@@ -9,7 +9,8 @@ Figures, per method, at ``--rate`` frames per second (default 100, so derivative
   labels' span (0 to the last segment's end: the neutral lead-in and tail are left out);
 - key-frame hit error: RMS over segments of the FAP error at each segment's centre (FAPU), and the largest
   marker error there (mm);
-- largest marker step between frames (mm), and the mean outer-lip gap change at bilabial centres (mm).
+- largest marker step between frames (mm), and the mean outer-lip gap change at bilabial centres (mm), from
+  the rest face (:func:`.keyframes.rest_face`: the neutral face as the space rebuilds it, where FAPs are 0).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import numpy as np
 
 from ...drivers.units import mm_per_unit
 from .animate import animate, marker_baseline, speech_path
-from .keyframes import model_keyframes, neutral_coordinates, speech_keys
+from .keyframes import model_keyframes, neutral_coordinates, rest_face, speech_keys
 from .labels import Segment
 from .transitions import Method, max_step, rms_jerk
 
@@ -57,6 +58,7 @@ def compare(model: Any, segments: Sequence[Segment], rate: float = 100.0) -> dic
     key_markers = model.faces(keys[visemes]) * mm
     bilabial = visemes == 1
     pi = model.points_index
+    rest = rest_face(model)
     for method in COMPARED:
         if isinstance(method, Baseline):  # (one member: MARKER_SPLINE)
             markers, faps = marker_baseline(model, times, centres, visemes, keys)
@@ -70,7 +72,7 @@ def compare(model: Any, segments: Sequence[Segment], rate: float = 100.0) -> dic
         markers_c = markers_c * mm
         n = int(inside.sum())
         gap_c = (markers_c[:, pi["8.1"], 1] - markers_c[:, pi["8.2"], 1]) - \
-            (model.neutral[pi["8.1"], 1] - model.neutral[pi["8.2"], 1]) * mm
+            (rest[pi["8.1"], 1] - rest[pi["8.2"], 1]) * mm
         out[method] = {
             "times": times,
             "markers": markers,
@@ -98,7 +100,7 @@ def table(results: dict[Method | Baseline, dict[str, Any]]) -> str:
 
 def plot(model: Any, segments: Sequence[Segment], results: dict[Method | Baseline, dict[str, Any]],
          path: str, visemes: np.ndarray) -> None:
-    """Lip gap, jaw drop and lip protrusion (mm from neutral) over time for each method."""
+    """Lip gap, jaw drop and lip protrusion (mm from the rest face) over time for each method."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -106,7 +108,7 @@ def plot(model: Any, segments: Sequence[Segment], results: dict[Method | Baselin
 
     pi = model.points_index
     mm = mm_per_unit(model.units)
-    nz = model.neutral * mm
+    nz = rest_face(model) * mm
     fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
     tracks = (
         ("outer-lip gap 8.1-8.2 (mm)", lambda m: (m[:, pi["8.1"], 1] - m[:, pi["8.2"], 1])

@@ -172,19 +172,21 @@ def _lips(jaw: float, upper: float, lower: float, width: float = 0.0, protrude: 
 #: measures it from 9.15 (here the nostril midpoint, 1.854 cm), so every target in MNS units (all but the
 #: corner stretches 53/54/6/7, in MW, whose definition did not change) is the old value × 2.884/1.854 = 1.556,
 #: rounded: the same millimetres as before.
-#: What each shape is meant to be, in mm on the AnimFace face (`visemes show`: markers, from the neutral face;
+#: What each shape is meant to be, in mm on the AnimFace face (`visemes show`: markers, from the rest face;
 #: 1 MNS = MNS0/1024 = 0.0181 mm there, 1 MW = 0.0702 mm):
 #: - p b m, lip closure: the outer lips 8.1/8.2 pressed together 3.7-3.8 mm beyond the closed neutral lips (the
-#:   lips compress after contact, Löfqvist & Gracco 1997): 140 MNS each. 70 × 1.556 = 109 gives -3.7 mm in FAPs
-#:   (from the rest face) but only -2.7 mm in the markers, the neutral face reconstructed from the viseme space
-#:   having its lips ~1 mm apart, so the closure target is set by the markers;
+#:   lips compress after contact, Löfqvist & Gracco 1997): 70 × 1.556 = 109 MNS each, -3.7 mm in the FAPs and
+#:   in the markers measured from the rest face (:func:`rest_face`, where the FAPs are zero). (The rest face's
+#:   lips are 0.96 mm further apart than the recorded neutral's on AnimFace: the 13-component space's residual
+#:   at 8.1/8.2, whatever the targets. A target of 140 once made up for it in the markers, which pressed the
+#:   lips 4.7 mm in the FAPs a renderer gets, and only on this model.)
 #: - open vowels, jaw opening (chin 2.1 down): ɑː 12 mm (700), ɒ 10 mm (560), e 8 mm (436), ɪ 4 mm (218);
 #:   consonants 1.3 (f v) to 5.4 mm (k g);
 #: - rounded sounds, lip protrusion (16/17) and rounding (corners in): ʊ +7 mm forward and -13 mm mouth width
-#:   (389 MNS, -110 MW), ʃ +6 mm (311), ɒ and r +3.7 mm (187);
+#:   (389 MNS, -110 MW), ʃ +5.5 mm (311), ɒ and r +3.3 mm (187);
 #: - spreading, corners out (MW, unchanged): ɪ +15 mm, e +8 mm, s z +6.5 mm of mouth width.
 DEFAULT_FAP_TARGETS: dict[int, dict[int, float]] = {
-    1: _lips(jaw=0, upper=140, lower=140, width=0, protrude=0, corners_up=0),   # p b m: lips pressed shut
+    1: _lips(jaw=0, upper=109, lower=109, width=0, protrude=0, corners_up=0),   # p b m: lips pressed shut
     2: _lips(jaw=93, upper=-62, lower=62, protrude=-93),       # f v: lower lip up and back to the teeth
     3: _lips(jaw=233, upper=-47, lower=-171),                  # T D: tongue between the teeth
     4: _lips(jaw=202, upper=-47, lower=-156),                  # t d
@@ -206,6 +208,15 @@ DEFAULT_LAMBDA = 100.0   # prior weight: a one-sigma move along a component cost
 def neutral_coordinates(model: Any) -> np.ndarray:
     """(K,) viseme-space coordinates of the model's neutral face."""
     return np.asarray(model.space.project(np.asarray(model.neutral, dtype=np.float64)[: model.n_space].reshape(-1)))
+
+
+def rest_face(model: Any) -> np.ndarray:
+    """(n_face, 3) the neutral face as the space rebuilds it, ``model.faces(neutral_coordinates(model))``.
+
+    This is what speech's silence looks like and where the FAP map is zero, so marker changes measured from
+    it are the ones the FAPs carry; it differs from the recorded ``model.neutral`` by the space's residual.
+    """
+    return np.asarray(model.faces(neutral_coordinates(model)))
 
 
 def speech_keys(model: Any, keys: VisemeKeys | np.ndarray) -> np.ndarray:

@@ -15,7 +15,14 @@ from visemespace.daemon.core.layout import load_layout
 from visemespace.daemon.core.model import Model
 from visemespace.daemon.core.train import train
 from visemespace.daemon.speech.animate import animate, marker_baseline
-from visemespace.daemon.speech.keyframes import VisemeKeys, default_keyframes, model_keyframes
+from visemespace.daemon.speech.keyframes import (
+    DEFAULT_FAP_TARGETS,
+    VisemeKeys,
+    default_keyframes,
+    model_keyframes,
+    neutral_coordinates,
+    rest_face,
+)
 from visemespace.daemon.speech.labels import parse_csv
 from visemespace.daemon.speech.transitions import Method
 from visemespace.drivers.recordings import load_recording
@@ -53,10 +60,11 @@ def model() -> Model:
     return m
 
 
-def _measures(model: Model, faces: np.ndarray) -> dict[str, np.ndarray]:
-    """Lip gap, protrusion and jaw drop in mm, relative to the neutral face: (..., ) arrays."""
+def _measures(model: Model, faces: np.ndarray, n: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Lip gap, protrusion and jaw drop in mm, relative to the face ``n`` (default: the rest face, the neutral
+    face as the space rebuilds it, where the FAPs are zero): (..., ) arrays."""
     pi = model.points_index
-    n = model.neutral
+    n = rest_face(model) if n is None else n
     up, lo, chin = pi["8.1"], pi["8.2"], pi["2.1"]
     mm = 10.0  # cm -> mm
     gap = (faces[..., up, 1] - faces[..., lo, 1]) - (n[up, 1] - n[lo, 1])
@@ -75,7 +83,35 @@ def test_default_key_frames_are_physically_plausible(model: Model) -> None:
     assert jaw[10] > 8.0 and jaw[13] > 6.0                       # open vowels open the jaw
     assert jaw[10] > jaw[11] > jaw[12] and jaw[13] > jaw[14]
     assert gap[10] > gap[12] and gap[10] > 8.0
-    assert abs(gap[0]) < 1.0 and abs(jaw[0]) < 1.0               # viseme 0: the neutral face (PCA residual)
+    assert abs(gap[0]) < 1e-9 and abs(jaw[0]) < 1e-9             # viseme 0: the rest face itself
+
+
+def _mm_from_faps(model: Model, keys: np.ndarray) -> np.ndarray:
+    """Outer-lip gap change (..., ) in mm told by the FAPs: 51 (8.1 down) and 52 (8.2 up) in MNS units."""
+    f = dict(zip(model.fap_map.numbers, np.moveaxis(model.fap_map.values(keys), -1, 0), strict=True))
+    return -(f[51] + f[52]) * model.fapu["MNS0"] / 1024.0 * 10.0  # cm -> mm
+
+
+def test_the_lip_closure_the_faps_send_is_the_one_the_markers_show(model: Model) -> None:
+    """p b m presses the lips 3.7 mm (the literature's 3.7-3.8 mm) in the FAPs a renderer gets, and the same in
+    the markers measured from the rest face; the rest face's 0.96 mm lip gap over the recorded neutral is
+    the space's residual, the same whatever the p b m target."""
+    keys = default_keyframes(model).keys
+    from_faps = _mm_from_faps(model, keys)
+    from_markers = _measures(model, model.faces(keys))["gap"]
+    np.testing.assert_allclose(from_markers, from_faps, atol=0.05)  # markers and FAPs agree on every viseme
+    assert -4.0 < from_faps[1] < -3.4, from_faps[1]
+    # the rest face against the recorded neutral, on the lips: the space's residual there
+    offset = _measures(model, rest_face(model), model.neutral)["gap"]
+    assert 0.5 < float(offset) < 1.5, offset
+    n_s = model.n_space
+    residual = np.linalg.norm(rest_face(model)[:n_s] - model.neutral[:n_s], axis=1) * 10.0
+    pi = model.points_index
+    assert residual[[pi["8.1"], pi["8.2"]]].max() <= residual.max()  # no worse than elsewhere on the face
+    targets = {**DEFAULT_FAP_TARGETS, 1: {n: 1.3 * v for n, v in DEFAULT_FAP_TARGETS[1].items()}}
+    other = default_keyframes(model, targets).keys
+    np.testing.assert_array_equal(other[0], neutral_coordinates(model))  # the rest face does not depend on it
+    assert _mm_from_faps(model, other)[1] < from_faps[1] - 0.8           # while the closure does
 
 
 @pytest.mark.parametrize("method", list(Method))

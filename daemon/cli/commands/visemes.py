@@ -96,14 +96,14 @@ def _extract(args: argparse.Namespace) -> int:
 
 
 def _table(model: object) -> None:
-    from ...speech.keyframes import model_keyframes
+    from ...speech.keyframes import model_keyframes, rest_face
     from ...speech.phonemes import VISEME_EXAMPLES, VISEME_NAMES
 
     m = model
     keys = model_keyframes(m)
     faces = m.faces(keys.keys)  # type: ignore[attr-defined]
     pi = m.points_index  # type: ignore[attr-defined]
-    neutral = m.neutral  # type: ignore[attr-defined]
+    neutral = rest_face(m)  # where the FAPs are zero: the changes below are the ones the FAPs carry
     mm = {"mm": 1.0, "cm": 10.0, "m": 1000.0}[m.units]  # type: ignore[attr-defined]
 
     def col(fp: str, axis: int) -> np.ndarray:
@@ -122,7 +122,8 @@ def _table(model: object) -> None:
         print(f"{v:>2} {VISEME_NAMES[v]:<9} {VISEME_EXAMPLES[v]:<17} {int(keys.counts[v]):>4} "
               f"{spread[v]:>7.3f} {aperture[v]:>+7.1f} {width[v]:>+6.1f} "
               f"{protrude[v]:>+6.1f} {jaw[v]:>+6.1f}")
-    print("n: labelled segments (0 = authored default); gap/width/protr/jaw: change from neutral")
+    print("n: labelled segments (0 = authored default); gap/width/protr/jaw: change from the neutral face as "
+          "the space rebuilds it (FAPs 0)")
 
 
 def _plot(model: object, path: str, name: str = "") -> None:
