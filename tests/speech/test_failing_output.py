@@ -27,7 +27,7 @@ from visemespace.daemon.core.model import Model
 from visemespace.daemon.formats.fapfile import FapWriter
 from visemespace.daemon.publish import Publishers
 from visemespace.daemon.speech.labels import Segment, write_csv
-from visemespace.daemon.speech.live import run_live
+from visemespace.daemon.speech.live import LiveSource, run_live
 
 MODEL = ROOT / "daemon" / "data" / "jaw-model.npz"
 #: 0.3 s of neutral rest before the p (from -0.2 s) and after the A: (to 0.7 s): 45 frames at 50 fps
@@ -172,8 +172,8 @@ def test_a_live_session_ends_when_its_last_output_fails(tmp_path: Path, full_aft
     pubs = Publishers(config, model.fap_map.numbers, fps=100.0)
     sent: list[int] = []
     stop = threading.Event()
-    session = threading.Thread(target=lambda: sent.append(run_live(model, "osc://127.0.0.1:0", pubs, rate=100.0,
-                                                                   stop=stop)))
+    session = threading.Thread(target=lambda: sent.append(run_live(model, LiveSource.parse("osc://127.0.0.1:0"), pubs,
+                                                                   rate=100.0, stop=stop)))
     session.start()
     session.join(30.0)  # ends by itself: nothing left to send to
     stop.set()
