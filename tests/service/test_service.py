@@ -65,7 +65,8 @@ def test_live_faps_equal_the_offline_pipeline_and_no_frame_is_lost(zmq_ctx, runn
     wait_until(lambda: svc.stats["frames_out"] == rec.n_frames, timeout=10)
     st = svc.status()
     assert st["frames_in"] == rec.n_frames and st["dropped"] == 0 and st["errors"] == 0
-    assert st["source"]["interruptions"] == 0 and st["source"]["stalls"] == 0  # waiting to start is neither
+    # (stalls and interruptions: the end of this list is a stall once 0.5 s pass, which a loaded host can
+    # reach before this line; tests/service/test_source_watch.py holds their rules on a set clock)
 
 
 def test_status_message_and_endpoints(zmq_ctx, running) -> None:
