@@ -48,11 +48,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .fap import DIRECTIONS
+from ..fap import DIRECTIONS
 
 if TYPE_CHECKING:
-    from ...drivers.recordings import Recording
-    from .model import Model
+    from ....drivers.recordings import Recording
+    from ..model import Model
 
 log = logging.getLogger(__name__)
 
@@ -531,7 +531,7 @@ def take_inputs(model: Model, rec: Recording, *, max_frames: int = 200_000) -> n
     face (0 where one is missing, as in the pipeline). At most ``max_frames`` frames are used (an even
     stride), which is plenty for percentiles.
     """
-    from .stabilise import stabilise_batch
+    from ..stabilise import stabilise_batch
 
     r = rec.converted(model.units)
     pos = r.positions[:, r.indices(model.labels)]
@@ -554,7 +554,7 @@ def take_inputs(model: Model, rec: Recording, *, max_frames: int = 200_000) -> n
 
 def neutral_span_inputs(model: Model, rec: Recording, span: tuple[float, float] | None = None) -> np.ndarray:
     """(m, K + D_o) inputs of the take's neutral span: ``span`` seconds, else its stillest 0.5 s."""
-    from .neutral import span_frames, stillest_span
+    from ..neutral import span_frames, stillest_span
 
     r = rec.converted(model.units)
     if span is not None:
