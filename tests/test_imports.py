@@ -18,6 +18,7 @@ with one shortest cycle through it as the example; there is no allowlist: any cy
 from __future__ import annotations
 
 import ast
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -179,3 +180,11 @@ def test_layers_import_only_downwards() -> None:
             if target.split(".")[1] in FORBIDDEN.get(folder, ()):
                 wrong.append(f"{module} imports {target}")
     assert not wrong, "; ".join(wrong)
+
+
+def test_every_package_folder_is_installed() -> None:
+    """A folder with an ``__init__.py`` that ``pyproject.toml`` does not list works from the checkout (the
+    editable install maps the three folders) but is missing from a wheel."""
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"]["setuptools"]["packages"])
+    folders = {name for name, path in module_files().items() if path.name == "__init__.py"}
+    assert folders - listed == set(), f"packages missing from pyproject.toml: {sorted(folders - listed)}"
