@@ -67,7 +67,6 @@ _SIDE = {
     "l": ("8.3", "8.5", "8.7", "5.1", "5.3", "9.1", "3.1", "3.3", "4.1", "4.3", "4.5", "left"),
     "r": ("8.4", "8.6", "8.8", "5.2", "5.4", "9.2", "3.2", "3.4", "4.2", "4.4", "4.6", "right"),
 }
-_INWARD = {"left": "right", "right": "left"}
 
 _JAW_LIMIT = "Chin marker (2.1) rides on soft tissue: it moves with the jaw, not exactly as the jaw bone"
 _LIP_LIMIT = "outer-lip markers (8.x) only: the inner lip contour and teeth are not seen"
