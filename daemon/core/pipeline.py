@@ -15,9 +15,9 @@ calls on preallocated arrays:
 With space markers missing, ``e`` comes from the eigenvalue-regularised least squares of
 :func:`~.pca.fill_solve_matrix` on the visible coordinates (the solve matrix is cached per gap pattern) and
 the missing coordinates of ``d`` from ``mu + T^T e``; a missing marker outside the space counts as at the
-neutral face. With fewer than 3 usable head markers the last head pose is held for ``hold_time`` seconds
-("held"), then the frame is "lost": the face relaxes to the neutral face (``pcs`` = the neutral face's
-coordinates, FAPs 0) and the residual is NaN.
+neutral face (both in :class:`~.gapfill.GapFiller`). With fewer than 3 usable head markers the last head
+pose is held for ``hold_time`` seconds ("held"), then the frame is "lost": the face relaxes to the neutral
+face (``pcs`` = the neutral face's coordinates, FAPs 0) and the residual is NaN.
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .gapfill import GapFiller
 from .model import Model, ModelError
-from .pca import fill_into, fill_solve_matrix
 from .stabilise import centre_target, fit_rigid, fit_rigid_centred
 from .stabilise_batch import fit_rigid_centred_frames
 
@@ -106,26 +106,12 @@ class BatchResult:
     pose: np.ndarray
 
 
-_CACHE_MAX = 64
 #: below this many frames, process_batch runs process() per frame (cheaper than the batch's fixed cost)
 BATCH_MIN = 6
 #: from this many frames on, process_batch fits the heads as one element-wise solve (below: one by one)
 BATCH_FIT_MIN = 40
 
 _Fit = tuple[tuple[float, ...], tuple[float, float, float], float]  # fit_rigid's (R row-major, t, rms)
-
-
-@dataclass(frozen=True, slots=True)
-class _GapFill:
-    """What one visibility pattern of the face needs, cached (see :meth:`Pipeline._fill_into`)."""
-
-    visible: np.ndarray  # (D_s,) bool, the visible coordinates of the space
-    tv: np.ndarray  # (K, V) the visible columns of T
-    solve: np.ndarray  # (K, V) fill_solve_matrix: e = solve @ (d_v - mu_v)
-    n_visible: int  # V // 3, the visible space markers
-    missing_space: np.ndarray  # (M,) the missing coordinates of the space (indices into d_s)
-    missing_other: np.ndarray  # the missing coordinates of the markers outside the space (indices into d)
-    filled: tuple[str, ...]  # labels of the missing face markers
 
 
 class Pipeline:
@@ -187,7 +173,7 @@ class Pipeline:
         self._disp = np.zeros(3 * self._n_face)
         self._fap_float = np.zeros(n_fap)
         self._pcs_neutral = space.project(self._neutral[:ds])
-        self._fill_cache: dict[bytes, _GapFill] = {}
+        self._gaps = GapFiller(model)
         self._result = FrameResult(
             faps=np.zeros(n_fap, dtype=np.int32),
             pcs=np.zeros(space.k),
@@ -259,9 +245,9 @@ class Pipeline:
             r2 = float(np.dot(centred, centred)) - float(np.dot(e, e))
             res.residual = math.sqrt(r2 / self._n_space) if r2 > 0.0 else 0.0
             np.subtract(self._d, self._neutral, out=self._disp)
-            res.filled = () if o2 == o2 else self._fill_other(self._stab, self._disp)
+            res.filled = () if o2 == o2 else self._gaps.fill_other(self._stab, self._disp)
         else:  # some space coordinates are NaN: estimate e from the visible ones, complete d - n
-            res.residual, res.filled = self._fill_into(self._stab, self._d, e, self._disp)
+            res.residual, res.filled = self._gaps.fill_into(self._stab, self._d, e, self._disp)
         f = self._fap_float
         np.dot(self._fap_g, self._disp, out=f)
         clamped = 0
@@ -415,9 +401,9 @@ class Pipeline:
         if gaps.any():
             for i in np.flatnonzero(gaps).tolist():
                 if e[i, 0] == e[i, 0]:  # only markers outside the space are missing
-                    filled[i] = self._fill_other(stab[i], disp[i])
+                    filled[i] = self._gaps.fill_other(stab[i], disp[i])
                 else:
-                    residual[i], filled[i] = self._fill_into(stab[i], d[i], e[i], disp[i])
+                    residual[i], filled[i] = self._gaps.fill_into(stab[i], d[i], e[i], disp[i])
                 np.dot(self._fap_g, disp[i], out=fap_float[i])
         return stab, e, fap_float, residual, filled
 
@@ -452,62 +438,6 @@ class Pipeline:
             if 3 <= len(keep) < self._n_head:
                 fit = fit_rigid([head[i] for i in keep], [self._head_target[i] for i in keep])
         return fit
-
-    def _gap_fill(self, visible_markers: np.ndarray) -> _GapFill:
-        """The cached :class:`_GapFill` of a visibility pattern ((n_face,) bool)."""
-        key = visible_markers.tobytes()
-        entry = self._fill_cache.get(key)
-        if entry is None:
-            space = self.model.space
-            ns = self._n_space
-            visible = np.repeat(visible_markers[:ns], 3)
-            tv = self._components[:, visible]
-            labels = self.model.face_labels
-            missing = ~np.repeat(visible_markers, 3)
-            entry = _GapFill(
-                visible=visible,
-                tv=tv,
-                solve=fill_solve_matrix(tv, space.eigenvalues, space.noise_variance),
-                n_visible=int(visible_markers[:ns].sum()),
-                missing_space=np.flatnonzero(missing[: 3 * ns]),
-                missing_other=np.flatnonzero(missing[3 * ns :]) + 3 * ns,
-                filled=tuple(labels[i] for i in np.flatnonzero(~visible_markers).tolist()),
-            )
-            if len(self._fill_cache) >= _CACHE_MAX:
-                self._fill_cache.pop(next(iter(self._fill_cache)))
-            self._fill_cache[key] = entry
-        return entry
-
-    def _fill_into(
-        self, stab: np.ndarray, d: np.ndarray, e: np.ndarray, disp: np.ndarray
-    ) -> tuple[float, tuple[str, ...]]:
-        """A frame with gaps: e (K,) from the visible space coordinates of stab (n_face, 3) / d (D,) (a view
-        of stab), and ``disp`` (D,) = d - n completed: missing space coordinates from ``mu + T^T e``, missing
-        coordinates outside the space at the neutral face (0).
-
-        Returns (the residual over the visible space markers, the filled labels).
-        """
-        gap = self._gap_fill(np.isfinite(stab).all(axis=1))
-        np.subtract(d, self._neutral, out=disp)
-        if gap.n_visible == 0:
-            e[:] = 0.0
-            residual = math.nan
-        else:
-            ds = self._mean.shape[0]
-            r2 = fill_into(gap.solve, gap.tv, d[:ds][gap.visible] - self._mean[gap.visible], e)
-            residual = math.sqrt(r2 / gap.n_visible)
-        ms = gap.missing_space
-        if ms.size:
-            disp[ms] = self._mean[ms] + e @ self._components[:, ms] - self._neutral[ms]
-        disp[gap.missing_other] = 0.0
-        return residual, gap.filled
-
-    def _fill_other(self, stab: np.ndarray, disp: np.ndarray) -> tuple[str, ...]:
-        """Every space marker visible, some others missing: their ``disp`` coordinates (NaN) set to 0 (the
-        neutral face); returns the filled labels."""
-        gap = self._gap_fill(np.isfinite(stab).all(axis=1))
-        disp[gap.missing_other] = 0.0
-        return gap.filled
 
     def head_pose(self) -> np.ndarray:
         """(4, 3) the head pose of the last frame, ``[R^T; t]`` (stabilised = ``[x, 1] @ pose``; a held or
