@@ -18,6 +18,7 @@ from ..core.fap import FAP_NAMES, FAP_TABLE
 from ..core.model import Model
 from .contours import contour_indices, mouth_gap_points
 from .faces import outside_markers
+from .fappanel import GROUPS, fap_group, reference_range
 
 
 def _rounded(a: np.ndarray, digits: int = 6) -> list[Any]:
@@ -63,8 +64,10 @@ def geometry(model: Model, name: str = "") -> dict[str, Any]:
     ``n_space``), ``space_labels``, ``mean`` (3 n_space), ``components`` (K x 3 n_space), ``sigma``
     (K, sqrt of the eigenvalues), ``explained`` (K), ``outside`` ({``faps``: FAP numbers, ``per_fap``:
     3 (n_face - n_space) x len(faps)}, :func:`.faces.outside_markers`), ``contours`` (name -> indices),
-    ``mouth_gap`` ([upper, lower] indices or null), ``faps`` (list of {number, name, direction, twins}: one
-    entry per :func:`fap_groups` group, ``twins`` the merged FAP numbers with identical values).
+    ``mouth_gap`` ([upper, lower] indices or null), ``faps`` (list of {number, name, direction, twins, group,
+    range}: one entry per :func:`fap_groups` group, ``twins`` the merged FAP numbers with identical values,
+    ``group`` its :class:`.fappanel.FapGroup`, ``range`` [lo, hi] its :func:`.fappanel.reference_range` or
+    null), ``fap_groups`` (the panel's groups in order: list of {group, mpeg4, title}).
     """
     sp = model.space
     outside = outside_markers(model)
@@ -87,6 +90,14 @@ def geometry(model: Model, name: str = "") -> dict[str, Any]:
         "outside": {"faps": list(outside.numbers), "per_fap": _rounded(outside.per_fap, 9)},
         "contours": contour_indices(model.points_index),
         "mouth_gap": None if gap is None else list(gap),
-        "faps": [{"number": g[0], "name": FAP_NAMES[g[0]], "direction": directions.get(g[0], ""),
-                  "twins": list(g[1:])} for g in fap_groups(model)],
+        "faps": [fap_entry(g, directions) for g in fap_groups(model)],
+        "fap_groups": [{"group": str(d.group), "mpeg4": d.mpeg4, "title": d.title} for d in GROUPS],
     }
+
+
+def fap_entry(group: tuple[int, ...], directions: dict[int, str] | None = None) -> dict[str, Any]:
+    """The page's description of one FAP row: ``group`` = (number, *twins) as :func:`fap_groups` gives."""
+    n = group[0]
+    rng = reference_range(n)
+    return {"number": n, "name": FAP_NAMES[n], "direction": (directions or fap_directions()).get(n, ""),
+            "twins": list(group[1:]), "group": str(fap_group(n).group), "range": None if rng is None else list(rng)}

@@ -32,7 +32,6 @@
   const view = Object.assign({}, HOME);
   let ws = null;
   let retry = 500;
-  let scale = {};             // FAP number -> running |max|
 
   // ---- geometry -------------------------------------------------------------------------------
 
@@ -199,6 +198,8 @@
 
   function drawFace() {
     const cv = $("face"), ctx = cv.getContext("2d");
+    const side = Math.round(cv.clientWidth);   // the canvas's CSS size follows the window (style.css)
+    if (side > 0 && (cv.width !== side || cv.height !== side)) { cv.width = side; cv.height = side; }
     ctx.clearRect(0, 0, cv.width, cv.height);
     const g = viewer.geometry;
     if (!g) return;
@@ -233,31 +234,136 @@
       }
     }
     ctx.fillStyle = "#555"; ctx.font = "12px sans-serif";
-    ctx.fillText(`grey: neutral; blue: this frame; orange: filled markers; ${g.layout}, ${g.units}`, 8, cv.height - 8);
+    ctx.fillText("grey: neutral; blue: this frame; orange: filled markers", 8, cv.height - 24);
+    ctx.fillText(`layout ${g.layout}, ${g.units}`, 8, cv.height - 8);
     if (isFinite(viewer.opening)) ctx.fillText(`lip gap ${viewer.opening.toFixed(1)} mm (${gapName()})`, 8, 16);
   }
 
-  function drawBars() {
-    const cv = $("bars"), ctx = cv.getContext("2d");
-    ctx.clearRect(0, 0, cv.width, cv.height);
-    const g = viewer.geometry, m = viewer.latest;
-    if (!g) return;
-    const rows = g.faps.length, h = Math.min(18, (cv.height - 4) / Math.max(rows, 1));
-    const x0 = 200, w = cv.width - x0 - 50, mid = x0 + w / 2;
-    ctx.font = `${Math.min(12, h - 3)}px sans-serif`;
-    ctx.strokeStyle = "#999"; ctx.beginPath(); ctx.moveTo(mid, 0); ctx.lineTo(mid, rows * h); ctx.stroke();
-    g.faps.forEach((f, i) => {
-      const y = i * h;
-      const v = m && m.faps && (String(f.number) in m.faps) ? m.faps[String(f.number)] : 0;
-      scale[f.number] = Math.max(scale[f.number] || 200, Math.abs(v));
-      const len = (v / scale[f.number]) * (w / 2);
-      ctx.fillStyle = v >= 0 ? "#1565c0" : "#c62828";
-      ctx.fillRect(Math.min(mid, mid + len), y + 2, Math.abs(len), h - 4);
-      ctx.fillStyle = "#222";
-      const label = [f.number].concat(f.twins || []).join("/");
-      ctx.fillText(`${label} ${f.name} (+${f.direction})`, 2, y + h - 4);
-      ctx.fillText(String(v), x0 + w + 6, y + h - 4);
-    });
+  // ---- the FAP panel --------------------------------------------------------------------------
+  // One row per FAP the model computes, in the MPEG-4 groups of geometry.fap_groups (daemon/view/fappanel.py):
+  // number, name, positive direction, a signed bar from a zero line in the middle of its track, the value.
+  // A FAP with a reference range is drawn to a fixed scale: the track's half-width is RANGE_HEADROOM times the
+  // range's larger end, the range's ends are marked, and a value at or past them turns the bar orange. A FAP
+  // without one is scaled to the largest magnitude seen. Behind each bar, the span of its last ENV_S seconds.
+
+  const RANGE_HEADROOM = 1.5;   // track half-width / the reference range's larger end
+  const ENV_S = 5;              // seconds of the min-max band (one bucket per second)
+  const IDLE = 0.02;            // a row whose band is narrower than this fraction of its scale is dimmed
+  const panel = {rows: [], bucket: -1, drawn: -1};
+
+  function el(tag, cls, text) {
+    const e = document.createElement(tag);
+    if (cls) e.className = cls;
+    if (text !== undefined) e.textContent = text;
+    return e;
+  }
+
+  function pos(v, S) {           // a value's place on its track, in % of the track's width
+    return 50 + 50 * Math.max(-1, Math.min(1, v / S));
+  }
+
+  function buildFapPanel(g) {
+    const cols = $("fap-cols");
+    cols.textContent = "";
+    panel.rows = [];
+    const order = (g.fap_groups || []).map((d) => d.group);
+    const byGroup = {};
+    for (const f of g.faps) (byGroup[f.group] = byGroup[f.group] || []).push(f);
+    for (const key of Object.keys(byGroup)) if (!order.includes(key)) order.push(key);
+    const titles = {};
+    for (const d of g.fap_groups || []) titles[d.group] = d;
+    let digits = 5;
+    for (const key of order) {
+      const faps = byGroup[key];
+      if (!faps) continue;
+      const box = el("div", faps.length <= 8 ? "fap-group whole" : "fap-group");
+      box.dataset.group = key;
+      const d = titles[key];
+      const h = el("h3", "", d ? d.title : key);
+      if (d) h.append(el("small", "", ` MPEG-4 group ${d.mpeg4}`));
+      box.append(h);
+      for (const f of faps) {
+        const row = el("div", "fap-row");
+        row.dataset.fap = String(f.number);
+        const num = el("span", "fap-num", [f.number].concat(f.twins || []).join("/"));
+        const name = el("span", "fap-name", f.name);
+        const dir = el("span", "fap-dir", f.direction ? "+" + f.direction : "");
+        const track = el("div", "fap-track");
+        const env = el("div", "fap-env"), bar = el("div", "fap-bar");
+        const val = el("span", "fap-val", "-"), flag = el("span", "fap-flag", "");
+        const r = {f, row, bar, env, val, flag, ranged: !!f.range, lo: 0, hi: 0, S: 256, peak: 0,
+                   bmin: new Float64Array(ENV_S).fill(Infinity), bmax: new Float64Array(ENV_S).fill(-Infinity)};
+        if (f.range) {
+          r.lo = f.range[0]; r.hi = f.range[1];
+          r.S = RANGE_HEADROOM * Math.max(Math.abs(r.lo), Math.abs(r.hi));
+          digits = Math.max(digits, String(Math.round(-r.S)).length);
+          if (r.lo === 0) {            // unidirectional: below 0 is outside its range
+            const off = el("div", "fap-off"); off.style.width = "50%"; track.append(off);
+          }
+          for (const t of r.lo === 0 ? [r.hi] : [r.lo, r.hi]) {
+            const tick = el("div", "fap-tick"); tick.style.left = pos(t, r.S) + "%"; track.append(tick);
+          }
+          row.title = `FAP ${f.number} ${f.name}: + = ${f.direction || "?"}; reference range ${r.lo} .. ${r.hi} ` +
+            `(dashed marks), bar end at ${r.lo === 0 ? "" : "±"}${r.S}`;
+        } else {
+          row.classList.add("unranged");
+          row.title = `FAP ${f.number} ${f.name}: no reference range; scaled to the largest value seen`;
+        }
+        track.append(env, bar, el("div", "fap-zero"));
+        row.dataset.scale = String(r.S);
+        row.append(num, name, dir, track, val, flag);
+        box.append(row);
+        panel.rows.push(r);
+      }
+      cols.append(box);
+    }
+    const n = panel.rows.reduce((a, r) => a + 1 + (r.f.twins || []).length, 0);
+    $("fap-count").textContent = `${n} FAPs in ${panel.rows.length} rows; `;
+    // fixed label columns, as wide as the widest label of each (every row's track then starts at one x)
+    const list = $("faps");
+    list.classList.add("measuring");
+    const width = (cls) => Math.ceil(Math.max(0, ...Array.from(cols.querySelectorAll(cls), (e) => e.scrollWidth)));
+    list.style.setProperty("--num-w", width(".fap-num") + "px");
+    list.style.setProperty("--name-w", width(".fap-name") + "px");
+    list.style.setProperty("--dir-w", width(".fap-dir") + "px");
+    list.style.setProperty("--val-w", (digits + 0.5) + "ch");
+    list.classList.remove("measuring");
+  }
+
+  function updateFapPanel() {
+    const m = viewer.latest;
+    if (!panel.rows.length || !m || viewer.frames === panel.drawn) return;
+    panel.drawn = viewer.frames;
+    const faps = m.faps || {}, clamped = (m.quality && m.quality.clamped) || 0;
+    const now = performance.now(), b = Math.floor(now / 1000), slot = b % ENV_S;
+    const fresh = b !== panel.bucket, stale = b - panel.bucket >= ENV_S;
+    panel.bucket = b;
+    for (const r of panel.rows) {
+      const raw = faps[String(r.f.number)];
+      const has = raw !== null && raw !== undefined && isFinite(raw);
+      const v = has ? Number(raw) : 0;
+      if (stale) { r.bmin.fill(Infinity); r.bmax.fill(-Infinity); } else if (fresh) { r.bmin[slot] = Infinity; r.bmax[slot] = -Infinity; }
+      if (has) { r.bmin[slot] = Math.min(r.bmin[slot], v); r.bmax[slot] = Math.max(r.bmax[slot], v); }
+      if (!r.ranged) { r.peak = Math.max(r.peak, Math.abs(v)); r.S = Math.max(256, 1.1 * r.peak); r.row.dataset.scale = String(r.S); }
+      const x = pos(v, r.S);
+      r.bar.style.left = Math.min(50, x) + "%";
+      r.bar.style.width = Math.abs(x - 50) + "%";
+      const past = has && r.ranged && (v >= r.hi || (r.lo < 0 && v <= r.lo));
+      r.bar.className = "fap-bar" + (v < 0 ? " neg" : "") + (past ? " past" : "");
+      let lo = Infinity, hi = -Infinity;
+      for (let i = 0; i < ENV_S; i++) { lo = Math.min(lo, r.bmin[i]); hi = Math.max(hi, r.bmax[i]); }
+      if (hi >= lo) {
+        const a = pos(lo, r.S), z = pos(hi, r.S);
+        r.env.style.left = a + "%"; r.env.style.width = Math.max(0.5, z - a) + "%";
+      } else r.env.style.width = "0";
+      r.row.classList.toggle("idle", !(hi - lo >= IDLE * r.S));
+      r.row.classList.toggle("past", past);
+      r.val.textContent = has ? String(Math.round(v)) : "-";
+      const isClamped = has && clamped > 0 && r.ranged && r.lo === 0 && v === 0;
+      const off = Math.abs(v) > r.S;
+      r.flag.textContent = isClamped ? "\u22A5" : off ? "\u00BB" : "";
+      r.flag.title = isClamped ? "clamped: came out below 0 and was sent as 0" : off ? "off the scale" : "";
+    }
   }
 
   function drawPcs() {
@@ -351,7 +457,7 @@
 
   function draw() {
     try {
-      drawFace(); drawBars(); drawPcs(); drawBlend(); drawStatus();
+      drawFace(); updateFapPanel(); drawPcs(); drawBlend(); drawStatus();
     } catch (err) {
       viewer.errors.push(String(err));
       console.error(err);
@@ -388,6 +494,9 @@
     } catch (err) {
       viewer.errors.push(String(err));
       setState("offline", "could not load the model geometry from the viewer server");
+    }
+    if (viewer.geometry) {
+      try { buildFapPanel(viewer.geometry); } catch (err) { viewer.errors.push(String(err)); console.error(err); }
     }
     connect();
     requestAnimationFrame(draw);
