@@ -248,7 +248,7 @@
 
   const RANGE_HEADROOM = 1.5;   // track half-width / the reference range's larger end
   const ENV_S = 5;              // seconds of the min-max band (one bucket per second)
-  const IDLE = 0.02;            // a row whose band is narrower than this fraction of its scale is dimmed
+  const IDLE = 0.02;            // a row that stayed within this fraction of its scale of 0 for ENV_S is dimmed
   const panel = {rows: [], bucket: -1, drawn: -1};
 
   function el(tag, cls, text) {
@@ -356,7 +356,7 @@
         const a = pos(lo, r.S), z = pos(hi, r.S);
         r.env.style.left = a + "%"; r.env.style.width = Math.max(0.5, z - a) + "%";
       } else r.env.style.width = "0";
-      r.row.classList.toggle("idle", !(hi - lo >= IDLE * r.S));
+      r.row.classList.toggle("idle", !(Math.max(Math.abs(lo), Math.abs(hi)) >= IDLE * r.S));
       r.row.classList.toggle("past", past);
       r.val.textContent = has ? String(Math.round(v)) : "-";
       const isClamped = has && clamped > 0 && r.ranged && r.lo === 0 && v === 0;
