@@ -48,6 +48,8 @@ class Track:
         pcs: (n, K) viseme-space coordinates.
         head: n head states; filled: n tuples of filled labels; residual_mm: (n,).
         note: what the page should say about how the face was obtained.
+        clamped: (n,) unidirectional FAPs clamped at 0 per frame (the pipeline's count), None for a FAP file
+            (which cannot tell a clamped 0 from a neutral one).
     """
 
     name: str
@@ -61,6 +63,7 @@ class Track:
     filled: tuple[tuple[str, ...], ...]
     residual_mm: np.ndarray
     note: str = ""
+    clamped: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -83,7 +86,8 @@ class Track:
             "faps": {str(n): int(v) for n, v in zip(self.numbers, self.faps[i].tolist(), strict=True)},
             "pcs": [round(x, 6) for x in self.pcs[i].tolist()],
             "quality": {"head": self.head[i], "filled": list(self.filled[i]),
-                        "residual_mm": None if math.isnan(res) else round(res, 4)},
+                        "residual_mm": None if math.isnan(res) else round(res, 4)}
+            | ({} if self.clamped is None else {"clamped": int(self.clamped[i])}),
         }
 
 
@@ -195,4 +199,4 @@ def load_track(path: str | Path, model: Model) -> Track:
     mm = model_units_to_mm(model)
     return Track(p.name, TrackKind.RECORDING, rec.times - rec.times[0], np.asarray(rec.frame_numbers, dtype=np.int64),
                  model.fap_map.numbers, res.faps.copy(), res.pcs.copy(), tuple(res.head), tuple(res.filled),
-                 res.residual * mm, "markers through the pipeline with this model")
+                 res.residual * mm, "markers through the pipeline with this model", res.clamped.copy())

@@ -36,7 +36,7 @@ MIN_TRACK_PX = 90.0
 #: here rather than taken from the module under test
 GRETA = {3: (0, 1080), 14: (0, 600), 4: (-600, 600), 5: (-1860, 1860), 15: (-1080, 1080), 18: (-420, 420),
          19: (-1080, 1080), 21: (-600, 600), 31: (-900, 900), 38: (-900, 900), 41: (-900, 900),
-         52: (-1860, 1860), 60: (-600, 600), 61: (-540, 540), 63: (-680, 680), 64: (-900, 900)}
+         52: (-1860, 1860), 60: (-600, 600), 61: (-540, 540), 62: (-540, 540), 63: (-680, 680), 64: (-900, 900)}
 
 
 @pytest.fixture(scope="module")
@@ -74,6 +74,20 @@ def test_geometry_rows_carry_group_and_range(model: Model) -> None:
     assert rows[31]["group"] == "brows" and rows[61]["group"] == "nose" and rows[39]["group"] == "cheeks"
     assert all(f["group"] in keys and f["range"] is not None for f in g["faps"])
     assert fap_entry((47,))["range"] is None and fap_entry((47,))["group"] == "tongue"
+
+
+def test_a_recording_tells_the_page_its_clamps(model: Model, tmp_path: Path) -> None:
+    """A recording's frames carry the pipeline's clamp count (the page flags clamped rows); a FAP file's do not."""
+    from visemespace.daemon.formats.fapfile import write_fap
+
+    track = load_track(DATA / "jaw.c3d", model)
+    cols = [track.numbers.index(3), track.numbers.index(14)]
+    counts = np.array([track.message(i)["quality"]["clamped"] for i in range(track.n_frames)])
+    assert counts.max() >= 1 and counts.min() == 0  # the take closes the jaw past neutral at times
+    zeros = (track.faps[:, cols] == 0).sum(axis=1)
+    assert np.all(counts <= zeros)  # only a one-sided FAP sent as 0 can have been clamped
+    path = write_fap(tmp_path / "t.fap", track.numbers, track.faps[:10], 60.0)
+    assert "clamped" not in load_track(path, model).message(0)["quality"]
 
 
 # ---- in Chromium ---------------------------------------------------------------------------------------------
@@ -313,7 +327,7 @@ def test_bars_show_the_streamed_values(model: Model, publisher: Publisher, tmp_p
         image = shots[w]
         for n, colour in ((3, BLUE), (5, RED), (31, ORANGE), (18, ORANGE)):
             r = rows[n]
-            y = int(round(r["row"][1])) + 5  # in the bar (3 px in from the row's edges), above the 5-s band
+            y = int(round(r["row"][1])) + 6  # in the bar (2 to 12 px down the row), above the 5-s band under it
             a, b = painted_run(image, y, int(r["track"][0]) - 3, int(r["track"][2]) + 3, colour)
             assert a == pytest.approx(r["bar"][0], abs=2.0) and b == pytest.approx(r["bar"][2], abs=2.0), \
                 f"{w}: FAP {n} painted {a}..{b}, laid out {r['bar'][0]:.1f}..{r['bar'][2]:.1f}"
