@@ -196,7 +196,8 @@ def test_every_label_is_readable_at_common_window_sizes(model: Model, tmp_path: 
                 layouts[w] = driver.execute_script(LAYOUT_JS)
                 driver.save_screenshot(str(tmp_path / f"view-{rows}-{w}.png"))
                 if layouts[w]["list"]["scrollHeight"] > layouts[w]["list"]["clientHeight"]:
-                    driver.execute_script("const l = document.getElementById('fap-list'); l.scrollTop = l.scrollHeight;")
+                    driver.execute_script("const l = document.getElementById('fap-list');"
+                                          "l.scrollTop = l.scrollHeight;")
                     layouts[f"{w}-end"] = driver.execute_script(LAYOUT_JS)
             errors = console_errors(driver)
             page_errors = driver.execute_script("return window.viewer.errors")
