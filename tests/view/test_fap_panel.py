@@ -109,6 +109,7 @@ for (const row of document.querySelectorAll('#fap-cols .fap-row')) {
   const q = (s) => row.querySelector(s);
   out.rows.push({fap: Number(row.dataset.fap), scale: Number(row.dataset.scale), cls: row.className,
     group: row.parentElement.dataset.group, row: R(row), track: R(q('.fap-track')), bar: R(q('.fap-bar')),
+    env: R(q('.fap-env')),
     barCls: q('.fap-bar').className, zero: R(q('.fap-zero')), ticks: Array.from(row.querySelectorAll('.fap-tick'), R),
     texts: Array.from(row.querySelectorAll('span'), (s) => ({cls: s.className, text: s.textContent, cell: R(s),
       box: textBox(s), font: parseFloat(getComputedStyle(s).fontSize), sw: s.scrollWidth, cw: s.clientWidth}))});
@@ -220,6 +221,10 @@ def test_every_label_is_readable_at_common_window_sizes(model: Model, tmp_path: 
         f"{layouts[w]['list']['scrollHeight']} px shown" for w, h in SIZES) + f"; screenshots in {tmp_path}")
 
 
+#: FAPs the publisher swings between two values, frame by frame (the 5-s band spans both)
+ALTERNATE = {15: (-300, 300)}
+
+
 class Publisher:
     """A plain pyzmq PUB (not the project's publisher) sending one fixed ``fap`` envelope at 60 Hz."""
 
@@ -235,7 +240,8 @@ class Publisher:
         seq = 0
         while not self.stop.is_set():
             now = time.time()
-            body = {"v": 1, "seq": seq, "t_source": None, "t_recv": now, "t_pub": now, "fap": self.faps,
+            faps = {**self.faps, **{n: v[seq % 2] for n, v in ALTERNATE.items()}}
+            body = {"v": 1, "seq": seq, "t_source": None, "t_recv": now, "t_pub": now, "fap": faps,
                     "pcs": [0.0] * self.k, "quality": {"head": "ok", "filled": [], "residual_mm": 0.1,
                                                        "clamped": self.clamped}}
             self.sock.send_multipart([b"fap", msgpack.packb(body)])
@@ -305,6 +311,13 @@ def test_bars_show_the_streamed_values(model: Model, publisher: Publisher, tmp_p
             left, right = r["track"][0], r["track"][2]
             half = (right - left) / 2
             assert zero == pytest.approx(left + half, abs=1.0), where  # the zero line in the track's middle
+            if n in ALTERNATE:  # the bar shows one of the two; the band under it spans both
+                a, b = (zero + half * x / scale for x in ALTERNATE[n])
+                assert r["env"][0] == pytest.approx(a, abs=1.5) and r["env"][2] == pytest.approx(b, abs=1.5), where
+                v = ALTERNATE[n][0] if r["bar"][0] < zero - 1 else ALTERNATE[n][1]
+            else:  # a constant value: the band is a sliver at the value
+                at = zero + half * float(np.clip(v / scale, -1.0, 1.0))
+                assert (r["env"][0] + r["env"][2]) / 2 == pytest.approx(at, abs=1.5), where
             want = min(abs(v) / scale, 1.0) * half
             width = r["bar"][2] - r["bar"][0]
             assert width == pytest.approx(want, abs=1.5), f"{where}: bar {width:.1f} px, want {want:.1f}"

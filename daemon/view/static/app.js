@@ -336,13 +336,14 @@
     panel.drawn = viewer.frames;
     const faps = m.faps || {}, clamped = (m.quality && m.quality.clamped) || 0;
     const now = performance.now(), b = Math.floor(now / 1000), slot = b % ENV_S;
-    const fresh = b !== panel.bucket, stale = b - panel.bucket >= ENV_S;
+    const clear = [];                // the one-second buckets begun since the last frame (older than ENV_S)
+    for (let k = Math.max(panel.bucket + 1, b - ENV_S + 1); k <= b; k++) clear.push(k % ENV_S);
     panel.bucket = b;
     for (const r of panel.rows) {
       const raw = faps[String(r.f.number)];
       const has = raw !== null && raw !== undefined && isFinite(raw);
       const v = has ? Number(raw) : 0;
-      if (stale) { r.bmin.fill(Infinity); r.bmax.fill(-Infinity); } else if (fresh) { r.bmin[slot] = Infinity; r.bmax[slot] = -Infinity; }
+      for (const k of clear) { r.bmin[k] = Infinity; r.bmax[k] = -Infinity; }
       if (has) { r.bmin[slot] = Math.min(r.bmin[slot], v); r.bmax[slot] = Math.max(r.bmax[slot], v); }
       if (!r.ranged) { r.peak = Math.max(r.peak, Math.abs(v)); r.S = Math.max(256, 1.1 * r.peak); r.row.dataset.scale = String(r.S); }
       const x = pos(v, r.S);
