@@ -88,6 +88,7 @@
     }
     viewer.lastSeq = m.seq;
     viewer.latest = m;
+    fapPanelFrame(m);
     const now = performance.now();
     viewer.arrivals.push(now);
     while (viewer.arrivals.length && now - viewer.arrivals[0] > 1000) viewer.arrivals.shift();
@@ -330,22 +331,38 @@
     list.classList.remove("measuring");
   }
 
-  function updateFapPanel() {
-    const m = viewer.latest;
-    if (!panel.rows.length || !m || viewer.frames === panel.drawn) return;
-    panel.drawn = viewer.frames;
-    const faps = m.faps || {}, clamped = (m.quality && m.quality.clamped) || 0;
-    const now = performance.now(), b = Math.floor(now / 1000), slot = b % ENV_S;
+  function fapValue(m, r) {       // [has, v]: whether the frame has the row's FAP as a number, and its value
+    const raw = m.faps ? m.faps[String(r.f.number)] : undefined;
+    const has = raw !== null && raw !== undefined && isFinite(raw);
+    return [has, has ? Number(raw) : 0];
+  }
+
+  // Every frame received (not only the ones drawn): the min-max band's buckets, and the scale of the rows
+  // without a reference range. The band covers the ENV_S seconds before the last frame received.
+  function fapPanelFrame(m) {
+    if (!panel.rows.length) return;
+    const b = Math.floor(performance.now() / 1000), slot = b % ENV_S;
     const clear = [];                // the one-second buckets begun since the last frame (older than ENV_S)
     for (let k = Math.max(panel.bucket + 1, b - ENV_S + 1); k <= b; k++) clear.push(k % ENV_S);
     panel.bucket = b;
     for (const r of panel.rows) {
-      const raw = faps[String(r.f.number)];
-      const has = raw !== null && raw !== undefined && isFinite(raw);
-      const v = has ? Number(raw) : 0;
+      const [has, v] = fapValue(m, r);
       for (const k of clear) { r.bmin[k] = Infinity; r.bmax[k] = -Infinity; }
-      if (has) { r.bmin[slot] = Math.min(r.bmin[slot], v); r.bmax[slot] = Math.max(r.bmax[slot], v); }
-      if (!r.ranged) { r.peak = Math.max(r.peak, Math.abs(v)); r.S = Math.max(256, 1.1 * r.peak); r.row.dataset.scale = String(r.S); }
+      if (!has) continue;
+      r.bmin[slot] = Math.min(r.bmin[slot], v); r.bmax[slot] = Math.max(r.bmax[slot], v);
+      if (!r.ranged && Math.abs(v) > r.peak) { r.peak = Math.abs(v); r.S = Math.max(256, 1.1 * r.peak); }
+    }
+  }
+
+  // Each animation frame with a new message: the rows show the latest one.
+  function updateFapPanel() {
+    const m = viewer.latest;
+    if (!panel.rows.length || !m || viewer.frames === panel.drawn) return;
+    panel.drawn = viewer.frames;
+    const clamped = (m.quality && m.quality.clamped) || 0;
+    for (const r of panel.rows) {
+      const [has, v] = fapValue(m, r);
+      if (!r.ranged) r.row.dataset.scale = String(r.S);
       const x = pos(v, r.S);
       r.bar.style.left = Math.min(50, x) + "%";
       r.bar.style.width = Math.abs(x - 50) + "%";
@@ -366,6 +383,7 @@
       r.flag.title = isClamped ? "clamped: came out below 0 and was sent as 0" : off ? "off the scale" : "";
     }
   }
+
 
   function drawPcs() {
     const cv = $("pcs"), ctx = cv.getContext("2d");
