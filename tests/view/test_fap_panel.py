@@ -34,9 +34,11 @@ MIN_TRACK_PX = 90.0
 
 #: the Greta ranges of shared/docs/mpeg4-fap.md (its lip/jaw/cheek table) and of Greta's editor, written out
 #: here rather than taken from the module under test
-GRETA = {3: (0, 1080), 14: (0, 600), 4: (-600, 600), 5: (-1860, 1860), 15: (-1080, 1080), 18: (-420, 420),
-         19: (-1080, 1080), 21: (-600, 600), 31: (-900, 900), 38: (-900, 900), 41: (-900, 900),
-         52: (-1860, 1860), 60: (-600, 600), 61: (-540, 540), 62: (-540, 540), 63: (-680, 680), 64: (-900, 900)}
+GRETA = {
+    3: (0, 1080), 14: (0, 600), 4: (-600, 600), 5: (-1860, 1860), 15: (-1080, 1080), 18: (-420, 420),
+    19: (-1080, 1080), 21: (-600, 600), 31: (-900, 900), 38: (-900, 900), 41: (-900, 900), 52: (-1860, 1860),
+    60: (-600, 600), 61: (-540, 540), 62: (-540, 540), 63: (-680, 680), 64: (-900, 900),
+}  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -119,8 +121,9 @@ return out;
 
 
 def set_size(driver: Any, w: int, h: int) -> None:
-    driver.execute_cdp_cmd("Emulation.setDeviceMetricsOverride",
-                           {"width": w, "height": h, "deviceScaleFactor": 1, "mobile": False})
+    driver.execute_cdp_cmd(
+        "Emulation.setDeviceMetricsOverride", {"width": w, "height": h, "deviceScaleFactor": 1, "mobile": False}
+    )
 
 
 def overlap(a: list[float], b: list[float]) -> float:
@@ -129,8 +132,12 @@ def overlap(a: list[float], b: list[float]) -> float:
 
 
 def inside(inner: list[float], outer: list[float], tol: float = 0.5) -> bool:
-    return (inner[0] >= outer[0] - tol and inner[1] >= outer[1] - tol and inner[2] <= outer[2] + tol
-            and inner[3] <= outer[3] + tol)
+    return (
+        inner[0] >= outer[0] - tol
+        and inner[1] >= outer[1] - tol
+        and inner[2] <= outer[2] + tol
+        and inner[3] <= outer[3] + tol
+    )
 
 
 def check_readable(layout: dict[str, Any], numbers: set[int], where: str) -> None:
@@ -189,16 +196,19 @@ def test_every_label_is_readable_at_common_window_sizes(model: Model, tmp_path: 
                 wait_for(driver, "return window.viewer.frames > 0 && window.viewer.transport")
                 driver.execute_script("if (window.viewer.transport.playing) document.getElementById('play').click()")
                 wait_for(driver, "return window.viewer.transport && !window.viewer.transport.playing")
-                driver.execute_script("const s = document.getElementById('seek'); s.value = '378';"
-                                      "s.dispatchEvent(new Event('input'));")
-                wait_for(driver, "return window.viewer.latest.index === 378 && "
-                                 "document.querySelector('.fap-row[data-fap=\"3\"] .fap-val').textContent !== '-'")
+                driver.execute_script(
+                    "const s = document.getElementById('seek'); s.value = '378';s.dispatchEvent(new Event('input'));"
+                )
+                wait_for(
+                    driver,
+                    "return window.viewer.latest.index === 378 && "
+                    "document.querySelector('.fap-row[data-fap=\"3\"] .fap-val').textContent !== '-'",
+                )
                 time.sleep(0.3)  # a few animation frames
                 layouts[w] = driver.execute_script(LAYOUT_JS)
                 driver.save_screenshot(str(tmp_path / f"view-{rows}-{w}.png"))
                 if layouts[w]["list"]["scrollHeight"] > layouts[w]["list"]["clientHeight"]:
-                    driver.execute_script("const l = document.getElementById('fap-list');"
-                                          "l.scrollTop = l.scrollHeight;")
+                    driver.execute_script("const l = document.getElementById('fap-list');l.scrollTop = l.scrollHeight;")
                     layouts[f"{w}-end"] = driver.execute_script(LAYOUT_JS)
             errors = console_errors(driver)
             page_errors = driver.execute_script("return window.viewer.errors")
@@ -216,9 +226,15 @@ def test_every_label_is_readable_at_common_window_sizes(model: Model, tmp_path: 
         big = layouts[1920]
         assert big["list"]["scrollHeight"] <= big["list"]["clientHeight"] + 1
         assert "1920-end" not in layouts
-    print(f"\nFAP panel ({rows}): " + "; ".join(
-        f"{w}x{h}: {len(layouts[w]['rows'])} rows, list {layouts[w]['list']['clientHeight']} of "
-        f"{layouts[w]['list']['scrollHeight']} px shown" for w, h in SIZES) + f"; screenshots in {tmp_path}")
+    print(
+        f"\nFAP panel ({rows}): "
+        + "; ".join(
+            f"{w}x{h}: {len(layouts[w]['rows'])} rows, list {layouts[w]['list']['clientHeight']} of "
+            f"{layouts[w]['list']['scrollHeight']} px shown"
+            for w, h in SIZES
+        )
+        + f"; screenshots in {tmp_path}"
+    )
 
 
 #: FAPs the publisher swings between two values, frame by frame (the 5-s band spans both)
@@ -241,9 +257,16 @@ class Publisher:
         while not self.stop.is_set():
             now = time.time()
             faps = {**self.faps, **{n: v[seq % 2] for n, v in ALTERNATE.items()}}
-            body = {"v": 1, "seq": seq, "t_source": None, "t_recv": now, "t_pub": now, "fap": faps,
-                    "pcs": [0.0] * self.k, "quality": {"head": "ok", "filled": [], "residual_mm": 0.1,
-                                                       "clamped": self.clamped}}
+            body = {
+                "v": 1,
+                "seq": seq,
+                "t_source": None,
+                "t_recv": now,
+                "t_pub": now,
+                "fap": faps,
+                "pcs": [0.0] * self.k,
+                "quality": {"head": "ok", "filled": [], "residual_mm": 0.1, "clamped": self.clamped},
+            }
             self.sock.send_multipart([b"fap", msgpack.packb(body)])
             seq += 1
             self.stop.wait(1 / 60)
@@ -279,8 +302,11 @@ def test_bars_show_the_streamed_values(model: Model, publisher: Publisher, tmp_p
     """Known values give bars of the right side, length and colour, the range marks and the flags."""
     from PIL import Image
 
-    server = ViewServer(LiveFeed(f"tcp://127.0.0.1:{publisher.port}", context=zmq.Context.instance()),
-                        geometry(model, "jaw-model.npz"), port=0)
+    server = ViewServer(
+        LiveFeed(f"tcp://127.0.0.1:{publisher.port}", context=zmq.Context.instance()),
+        geometry(model, "jaw-model.npz"),
+        port=0,
+    )
     url = server.start_thread()
     layouts, shots = {}, {}
     try:
@@ -288,8 +314,11 @@ def test_bars_show_the_streamed_values(model: Model, publisher: Publisher, tmp_p
             for w, h in SIZES:
                 set_size(driver, w, h)
                 driver.get(url)
-                wait_for(driver, "return window.viewer.frames > 10 && "
-                                 "document.querySelector('.fap-row[data-fap=\"3\"] .fap-val').textContent === '540'")
+                wait_for(
+                    driver,
+                    "return window.viewer.frames > 10 && "
+                    "document.querySelector('.fap-row[data-fap=\"3\"] .fap-val').textContent === '540'",
+                )
                 time.sleep(0.3)
                 layouts[w] = driver.execute_script(LAYOUT_JS)
                 shots[w] = np.asarray(Image.open(io.BytesIO(driver.get_screenshot_as_png())).convert("RGB"))
@@ -343,5 +372,6 @@ def test_bars_show_the_streamed_values(model: Model, publisher: Publisher, tmp_p
             r = rows[n]
             y = int(round(r["row"][1])) + 6  # in the bar (2 to 12 px down the row), above the 5-s band under it
             a, b = painted_run(image, y, int(r["track"][0]) - 3, int(r["track"][2]) + 3, colour)
-            assert a == pytest.approx(r["bar"][0], abs=2.0) and b == pytest.approx(r["bar"][2], abs=2.0), \
+            assert a == pytest.approx(r["bar"][0], abs=2.0) and b == pytest.approx(r["bar"][2], abs=2.0), (
                 f"{w}: FAP {n} painted {a}..{b}, laid out {r['bar'][0]:.1f}..{r['bar'][2]:.1f}"
+            )
