@@ -21,8 +21,8 @@ connection as a protocol error and does not connect again, so a publisher that s
 memory is spent on it; the subscriber then sees no messages, and a new one connects afresh).
 With ``curve`` keys the subscriber talks to a CURVE daemon. A refused subscriber receives nothing, which by
 itself looks like a daemon that is not there; with ``watch_handshakes`` the subscriber reads its socket's
-monitor events and counts each failed handshake in ``stats.refused``, with the latest reason (a
-:class:`Refusal`) in ``stats.refusal`` (cleared by a handshake that succeeds).
+monitor events and counts each failed handshake in ``stats.refused``, with the most specific reason seen
+since the last handshake that succeeded (a :class:`Refusal`, see :func:`merge_refusal`) in ``stats.refusal``.
 
 Thread safety: create, use and close a :class:`Subscriber` in one thread.
 """
@@ -85,6 +85,10 @@ class Refusal(enum.StrEnum):
     PROTOCOL = "protocol"        # another ZMTP protocol error
 
 
+#: how much a refusal says: until a handshake succeeds, a retry's less specific reason does not replace a
+#: more specific one (on a busy host the peer can close a retry before libzmq sees why it failed)
+_SPECIFIC = {Refusal.NOT_ALLOWED: 2, Refusal.MECHANISM: 2, Refusal.PROTOCOL: 1, Refusal.FAILED: 0}
+
 #: the monitor events a subscriber that watches its handshakes reads
 _HANDSHAKE_EVENTS = (zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_HANDSHAKE_FAILED_AUTH
                      | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
@@ -100,6 +104,12 @@ def refusal_of(event: int, value: int) -> Refusal | None:
     if event == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL:
         return Refusal.FAILED
     return None
+
+
+def merge_refusal(known: Refusal | None, new: Refusal) -> Refusal:
+    """The reason to report after a failed handshake ``new`` when ``known`` was reported since the last
+    one that succeeded: the more specific of the two, the newer on a tie."""
+    return known if known is not None and _SPECIFIC[known] > _SPECIFIC[new] else new
 
 
 @dataclass
@@ -189,10 +199,11 @@ class Subscriber:
             if why is None:
                 self.stats.refusal = None  # a handshake succeeded
                 continue
-            if why != self.stats.refusal:
-                log.warning("the handshake with %s failed: %s", self.endpoint, why)
             self.stats.refused += 1
-            self.stats.refusal = why
+            merged = merge_refusal(self.stats.refusal, why)
+            if merged != self.stats.refusal:
+                log.warning("the handshake with %s failed: %s", self.endpoint, merged)
+            self.stats.refusal = merged
 
     def recv(self, timeout: float | None = None) -> FapFrame | StatusMessage | None:
         """The next message, or None after ``timeout`` seconds (None: wait forever). Bad ones are

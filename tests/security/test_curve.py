@@ -271,3 +271,16 @@ def test_each_failed_handshake_event_has_its_refusal_and_words() -> None:
     view.started -= 5.0
     view.refusal = Refusal.NOT_ALLOWED
     assert view.quiet() == f"nothing received for 5 s: {explain(Refusal.NOT_ALLOWED, True)}"
+
+
+def test_a_retry_that_fails_with_less_detail_does_not_hide_why() -> None:
+    """On a busy host a retry against a daemon without CURVE can end before libzmq sees the mechanism
+    mismatch (no detail): the reason reported stays the mismatch until a handshake succeeds."""
+    from visemespace.daemon.client.subscriber import Refusal, merge_refusal
+
+    assert merge_refusal(None, Refusal.FAILED) is Refusal.FAILED
+    assert merge_refusal(Refusal.MECHANISM, Refusal.FAILED) is Refusal.MECHANISM
+    assert merge_refusal(Refusal.MECHANISM, Refusal.PROTOCOL) is Refusal.MECHANISM
+    assert merge_refusal(Refusal.NOT_ALLOWED, Refusal.FAILED) is Refusal.NOT_ALLOWED
+    assert merge_refusal(Refusal.FAILED, Refusal.MECHANISM) is Refusal.MECHANISM  # more detail wins
+    assert merge_refusal(Refusal.MECHANISM, Refusal.NOT_ALLOWED) is Refusal.NOT_ALLOWED  # a tie: the newer
