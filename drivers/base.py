@@ -14,8 +14,9 @@ so a server that accepts and then breaks framing is retried ever more slowly (``
 **Idle timeout.** A driver whose ``idle`` is set (the TCP/UDP network drivers: ``?idle=`` in their URL)
 takes a connection that brings no frame and no other good packet for ``idle_limit`` seconds as dead: it is
 dropped and connected again (``stats.idle_timeouts``, one log line each). Half-way through that time the
-driver's ``_probe`` hook asks the server for a sign of life (a Vicon Ping, a QTM ``Version`` command), so a
-live server that is only not sending frames (QTM not measuring) keeps its connection. ``idle=auto`` (the
+driver's ``_probe`` hook asks the server for a sign of life (a Vicon Ping, a QTM ``Version`` command, a
+NatNet echo request), so a live server that is only not sending frames (QTM not measuring, Motive paused)
+keeps its connection. ``idle=auto`` (the
 default) is ``max(IDLE_AUTO_MIN, IDLE_PERIODS / rate)``, ``idle=SECONDS`` (at least ``IDLE_FLOOR``) fixes
 it, ``idle=off`` turns it off.
 

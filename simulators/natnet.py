@@ -4,9 +4,15 @@ Two sockets, as Motive has: the command socket (default port 1510; ``port=0`` le
 NAT_CONNECT with SERVERINFO (announcing the data socket's port), NAT_REQUEST_MODELDEF with MODELDEF (one
 marker set named ``subject``, by default the recording's name, listing its labels), NAT_REQUEST
 ``FrameRate`` with a float32 NAT_RESPONSE, ``Bitstream,X.Y`` with an int32 0 (and switches that client's
-protocol), other requests with NAT_UNRECOGNIZED, NAT_REQUEST_FRAMEOFDATA with the latest frame;
-keepalives are not answered. The data socket (``data_port``, default 0: OS-picked; Motive uses 1511) sends
-every frame to every client, addressed to where its NAT_CONNECT came from.
+protocol), other requests with NAT_UNRECOGNIZED, NAT_REQUEST_FRAMEOFDATA with the latest frame,
+NAT_ECHOREQUEST with NAT_ECHORESPONSE (its token, then the arrival time on the monotonic clock in ticks of
+``CLOCK_FREQUENCY``; the frames' stamps count replay time, so the two are not on one clock as Motive's
+are); keepalives are not answered. The data socket (``data_port``, default 0: OS-picked; Motive uses 1511)
+sends every frame to every client, addressed to where its NAT_CONNECT came from.
+
+``pause()`` makes it a Motive that is connected but not streaming (paused, no take playing): commands and
+echoes are still answered, no frame is sent (the replay clock runs on, so the frames due meanwhile are
+skipped and frame numbers jump on ``resume()``). It may be called before ``start()``: no take playing.
 
 Each client gets the protocol version its NAT_CONNECT asks for when it is one of 3.0, 3.1, 4.0, 4.1, else
 ``version`` (default 4.1). Frames carry the marker set in metres (float32, NaN for a gap), the same markers
@@ -36,7 +42,9 @@ from ..drivers.natnet.messages import (
     VERSIONS,
     ServerInfo,
     decode_connect,
+    decode_echo_request,
     decode_string,
+    encode_echo_response,
     encode_frame_rate,
     encode_modeldef,
     encode_response_int,
@@ -119,6 +127,9 @@ class NatNetSimulator(Simulator):
         self.bad_packets = 0
         self._throttle = LogThrottle(log)  # used by the serving thread only
         self.keepalives = 0
+        self.echoes = 0  # echo requests answered
+        self.paused_frames = 0  # frames not sent because the simulator was paused
+        self._paused = threading.Event()
 
     # -- lifecycle ----------------------------------------------------------------------------------------
     def _open(self) -> int:
@@ -144,6 +155,20 @@ class NatNetSimulator(Simulator):
             if sock is not None:
                 sock.close()
         self._cmd = self._data = None
+
+    def pause(self) -> None:
+        """Stop sending frames, as a paused Motive does; commands and echoes are still answered."""
+        self._paused.set()
+        log.info("natnet simulator: paused (no frames until resumed)")
+
+    def resume(self) -> None:
+        """Send frames again (from the frame due now: the ones due while paused are not sent)."""
+        self._paused.clear()
+        log.info("natnet simulator: resumed")
+
+    @property
+    def paused(self) -> bool:
+        return self._paused.is_set()
 
     @property
     def clients(self) -> int:
@@ -184,6 +209,9 @@ class NatNetSimulator(Simulator):
                 log.info("natnet simulator: client %s silent for %.1f s, forgotten", addr, self.client_timeout)
                 del self._clients[addr]
             clients = [(c.addr, c.version) for c in self._clients.values()]
+        if self._paused.is_set():
+            self.paused_frames += 1
+            return
         cache: dict[tuple[int, int], bytes] = {}
         for addr, version in clients:
             datagram = cache.get(version)
@@ -253,6 +281,10 @@ class NatNetSimulator(Simulator):
                 self._send_data(self.frame_datagram(*latest, version), addr)
         elif message_id == MessageId.REQUEST:
             sock.sendto(self._request(decode_string(payload), client), addr)
+        elif message_id == MessageId.ECHO_REQUEST:
+            token = decode_echo_request(payload)
+            sock.sendto(encode_echo_response(token, int(now * CLOCK_FREQUENCY)), addr)  # ticks at arrival
+            self.echoes += 1
         else:
             sock.sendto(encode_message(MessageId.UNRECOGNIZED), addr)
             raise NatNetProtocolError(f"unexpected message id {message_id}")

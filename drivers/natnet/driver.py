@@ -13,14 +13,24 @@ URL format: ``natnet://HOST[:PORT][?subject=NAME&version=4.1&data_port=1511&time
 - ``timeout``: seconds allowed for the handshake (default 3).
 - ``idle``: seconds without any good datagram from the server before the driver takes it as gone and
   connects again (``stats.idle_timeouts``; default: ``timeout``); ``auto`` = 100 frame periods, at least
-  2 s; ``off``. See :mod:`..base`.
+  2 s; ``off``. Half-way through, the driver sends NAT_ECHOREQUEST; Motive answers it even when it streams
+  no frames (paused, no take playing), and the answer keeps the connection. When the server answers but
+  still sends no frames, the next probe also sends NAT_CONNECT again (``resubscribes``), so a Motive that
+  restarted and forgot its unicast clients streams to this one again; a SERVERINFO that then differs from
+  the first (another data port, version ...) makes the driver connect again from the start. See
+  :mod:`..base`.
 - ``keepalive``: seconds between NAT_KEEPALIVE messages while streaming (default 1; the server does not
   answer them).
 
 The session: one UDP socket on an OS-picked local port sends NAT_CONNECT to the command port and reads
 SERVERINFO; then NAT_REQUEST_MODELDEF (marker sets and their marker names) and NAT_REQUEST ``FrameRate``.
 The server sends FRAMEOFDATA from its data port to that socket. Frames from any other port, from another
-host, or that do not decode are counted in ``stats.bad_packets`` and dropped.
+host, or that do not decode are counted in ``stats.bad_packets`` and dropped, and so is a NAT_ECHORESPONSE
+that is not 16 bytes or does not carry the token of an echo request this connection sent, and a SERVERINFO
+that does not decode.
+
+``adopt_session(info, modeldef)`` sets a driver up from a SERVERINFO and a MODELDEF without a handshake, to
+feed it datagrams with ``feed_datagram`` (tests, benchmarks, captured traffic).
 
 **Units.** NatNet streams meters (Motive's default); the driver multiplies by 1000, so frames are in
 **millimetres** and ``driver.units == "mm"`` (the daemon scales to the layout's units). **Gaps.** A marker
@@ -52,11 +62,13 @@ from .messages import (
     COMMAND_PORT,
     VERSIONS,
     ServerInfo,
+    decode_echo_response,
     decode_frame_rate,
     decode_modeldef,
     decode_server_info,
     decode_string,
     encode_connect,
+    encode_echo_request,
     encode_request,
     parse_version,
 )
@@ -72,6 +84,7 @@ log = logging.getLogger(__name__)
 RESEND = 0.5  # s between repeats of an unanswered handshake request (UDP may lose it)
 MAX_DATAGRAM = 65535 + 4
 RCVBUF = 1 << 20  # bytes asked for the socket's receive buffer
+ECHO_PENDING = 4  # unanswered echo requests remembered (their tokens); older ones are forgotten
 M_TO_MM = 1000.0
 
 
@@ -119,15 +132,52 @@ class NatNetDriver(Driver):
         self._next_keepalive = 0.0
         self._modeldef_requested = 0.0  # monotonic time of an unanswered NAT_REQUEST_MODELDEF, 0 if none
         self._rate_requested = False
+        #: seconds between the last answered NAT_ECHOREQUEST and its answer, None until one is answered
+        self.echo_rtt: float | None = None
+        self._echoes: dict[int, float] = {}  # token -> monotonic send time of the unanswered echo requests
+        #: NAT_CONNECTs sent again to a server that answered a probe but sent no frames (see the module docstring)
+        self.resubscribes = 0
+        self._answered = 0  # probes answered since the last frame
+        self._server_changed = ""  # why the session must start again (a SERVERINFO that differs), "" if not
 
     # -- connection ---------------------------------------------------------------------------------------
-    def _connect(self) -> None:
+    def _open_socket(self) -> None:
         self._ip = socket.gethostbyname(self.host)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        with contextlib.suppress(OSError):  # room for bursts; the kernel may cap it (net.core.rmem_max)
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
-        sock.bind(("0.0.0.0", 0))
+        try:
+            with contextlib.suppress(OSError):  # room for bursts; the kernel may cap it (net.core.rmem_max)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
+            sock.bind(("0.0.0.0", 0))
+        except OSError:
+            sock.close()
+            raise
         self._sock = sock
+        self._echoes.clear()
+        self._answered = 0
+        self._server_changed = ""
+
+    def adopt_session(self, info: ServerInfo, modeldef: bytes) -> None:
+        """Take ``info`` (a SERVERINFO) and ``modeldef`` (a MODELDEF payload) as the server's answers, without a
+        handshake, so that ``feed_datagram`` decodes that server's datagrams: for tests, benchmarks and
+        captured traffic. Opens the socket the driver's own requests go out from (to ``HOST:PORT``) unless it
+        is open; raises ``ConnectionError`` (and closes it) for what a handshake would refuse. ``close()`` ends
+        it."""
+        opened = self._sock is None
+        if opened:
+            self._open_socket()
+        try:
+            with self._handshake(NatNetProtocolError):  # closes the socket on failure
+                self._apply_server_info(info)
+                self._apply_modeldef(modeldef)
+                self._server_changed = ""
+        except OSError:
+            self.connected = False
+            raise
+        if opened:
+            self._on_connected()
+
+    def _connect(self) -> None:
+        self._open_socket()
         deadline = time.monotonic() + self.timeout
         with self._handshake(NatNetProtocolError):
             info = self._await(encode_connect(self.requested_version), MessageId.SERVERINFO, deadline, "NAT_CONNECT")
@@ -218,6 +268,39 @@ class NatNetDriver(Driver):
                 sock.sendto(encode_message(MessageId.DISCONNECT), (self._ip, self.port))
             sock.close()
 
+    def _probe(self) -> None:
+        """Nothing for half the idle timeout: NAT_ECHOREQUEST, which Motive answers even when it streams no
+        frames; its token is the send time in monotonic nanoseconds. After an answered probe and still no
+        frame, NAT_CONNECT goes out too (see the module docstring)."""
+        if self._answered:
+            self.resubscribes += 1
+            self.throttle.info("%s: the server answers but sends no frames; sending NAT_CONNECT again",
+                               self.url.raw)
+            self._send(encode_connect(self.requested_version))
+        sent = time.monotonic_ns()
+        while sent in self._echoes:  # a coarse clock: keep the tokens distinct
+            sent += 1
+        self._send(encode_echo_request(sent))
+        self._echoes[sent] = sent / 1e9
+        while len(self._echoes) > ECHO_PENDING:
+            del self._echoes[next(iter(self._echoes))]
+
+    def _echoed(self, payload: bytes) -> None:
+        token, _ticks = decode_echo_response(payload)
+        sent = self._echoes.pop(token, None)
+        if sent is None:
+            raise NatNetProtocolError(f"echo response with token {token}, which no echo request here carried")
+        self.echo_rtt = time.monotonic() - sent
+        self._answered += 1
+
+    def _server_info_again(self, payload: bytes) -> None:
+        """A SERVERINFO during the session (the answer to a repeated NAT_CONNECT): the same as at the start, or
+        the server restarted with other settings and the session starts again."""
+        info = decode_server_info(payload)
+        if info != self.server:
+            self._server_changed = (f"the server's SERVERINFO changed (protocol {info.version[0]}.{info.version[1]}, "
+                                    f"data port {info.data_port}): connecting again")
+
     # -- datagrams in -------------------------------------------------------------------------------------
     def _send(self, datagram: bytes) -> None:
         if self._sock is None:
@@ -252,6 +335,8 @@ class NatNetDriver(Driver):
             frame = self.feed_datagram(*got)
             if frame is not None:
                 return frame
+            if self._server_changed:
+                raise ConnectionError(self._server_changed)
 
     def feed_datagram(self, data: bytes, addr: tuple[str, int]) -> MarkerFrame | None:
         """Handle one datagram from ``addr``; a frame, or None. A bad one is counted and dropped."""
@@ -265,15 +350,21 @@ class NatNetDriver(Driver):
                 frame = self._decode_frame(payload)
                 if frame is None:
                     self._mark_alive()  # a delivered frame marks it in the base
+                else:
+                    self._answered = 0
                 return frame
             if message_id == MessageId.MODELDEF:
                 self._apply_modeldef(payload)
             elif message_id == MessageId.RESPONSE and self._rate_requested and len(payload) == 4:
                 self._rate_requested = False
                 self.rate = decode_frame_rate(payload)
+            elif message_id == MessageId.ECHO_RESPONSE:
+                self._echoed(payload)
             elif message_id == MessageId.MESSAGESTRING:
                 self.throttle.info("%s: server says %s", self.url.raw, decode_string(payload))
-            elif message_id in (MessageId.SERVERINFO, MessageId.RESPONSE, MessageId.UNRECOGNIZED):
+            elif message_id == MessageId.SERVERINFO:
+                self._server_info_again(payload)
+            elif message_id in (MessageId.RESPONSE, MessageId.UNRECOGNIZED):
                 self.throttle.log(logging.DEBUG, "%s: ignoring message %d", self.url.raw, message_id)
             else:
                 raise NatNetProtocolError(f"unexpected message id {message_id}")

@@ -11,6 +11,8 @@ on every byte. The datagram header, message ids and the error are :mod:`.wire`; 
   later) ``u64`` high-resolution clock frequency, ``u16`` data port, ``u8`` multicast, ``u8[4]`` address;
 - MODELDEF: ``i32`` dataset count, per dataset ``i32`` type, [4.1: ``i32`` byte size], the body; a marker
   set body is ``name\\0, i32 n, n x name\\0``;
+- NAT_ECHOREQUEST: ``u64`` token chosen by the client; NAT_ECHORESPONSE: that ``u64`` token echoed, then the
+  server's ``u64`` high-resolution clock tick at which the request arrived (16 bytes);
 
 Everything a peer could get wrong raises :class:`NatNetProtocolError` (a ``ValueError``); the caller counts
 and drops the datagram.
@@ -47,6 +49,8 @@ CONNECT_VERSION_OFFSET = 265
 
 SERVER_INFO = struct.Struct("<256s4s4sQHB4s")  # 279 bytes, protocol 3.0 and later
 SERVER_INFO_OLD = struct.Struct("<256s4s4s")  # 264 bytes, before 3.0
+ECHO_REQUEST = struct.Struct("<Q")  # the client's token
+ECHO_RESPONSE = struct.Struct("<QQ")  # the token echoed, the server's clock tick when the request arrived
 _F32 = struct.Struct("<f")
 
 
@@ -269,3 +273,30 @@ def decode_frame_rate(payload: bytes) -> float:
 def encode_response_int(value: int) -> bytes:
     """A NAT_RESPONSE carrying one int32 (Motive answers ``Bitstream,X.Y`` with 0 on success, -1 if not)."""
     return encode_message(MessageId.RESPONSE, I32.pack(value))
+
+
+# -- echo --------------------------------------------------------------------------------------------------
+def encode_echo_request(token: int) -> bytes:
+    """NAT_ECHOREQUEST carrying ``token`` (a u64 the server sends back unchanged)."""
+    return encode_message(MessageId.ECHO_REQUEST, ECHO_REQUEST.pack(token))
+
+
+def decode_echo_request(payload: bytes) -> int:
+    """The token of a NAT_ECHOREQUEST payload, which must be 8 bytes."""
+    if len(payload) != ECHO_REQUEST.size:
+        raise NatNetProtocolError(f"echo request has {len(payload)} bytes, expected {ECHO_REQUEST.size}")
+    (token,) = ECHO_REQUEST.unpack(payload)
+    return int(token)
+
+
+def encode_echo_response(token: int, ticks: int) -> bytes:
+    """NAT_ECHORESPONSE: ``token`` from the request, ``ticks`` of the server's clock when it arrived."""
+    return encode_message(MessageId.ECHO_RESPONSE, ECHO_RESPONSE.pack(token, ticks))
+
+
+def decode_echo_response(payload: bytes) -> tuple[int, int]:
+    """``(token, server ticks)`` of a NAT_ECHORESPONSE payload, which must be 16 bytes."""
+    if len(payload) != ECHO_RESPONSE.size:
+        raise NatNetProtocolError(f"echo response has {len(payload)} bytes, expected {ECHO_RESPONSE.size}")
+    token, ticks = ECHO_RESPONSE.unpack(payload)
+    return int(token), int(ticks)

@@ -28,10 +28,14 @@ from visemespace.drivers.natnet.messages import (
     VERSIONS,
     ServerInfo,
     decode_connect,
+    decode_echo_request,
+    decode_echo_response,
     decode_frame_rate,
     decode_modeldef,
     decode_server_info,
     encode_connect,
+    encode_echo_request,
+    encode_echo_response,
     encode_frame_rate,
     encode_modeldef,
     encode_request,
@@ -62,6 +66,23 @@ def test_message_header_and_requests():
     assert decode_message(b"\x07\x00\x02\x00ab") == (7, b"ab")
     assert encode_frame_rate(120.0) == b"\x03\x00\x04\x00" + struct.pack("<f", 120.0)
     assert decode_frame_rate(struct.pack("<f", 120.0)) == 120.0
+
+
+def test_echo_request_and_response_bytes():
+    """NAT_ECHOREQUEST: id 12, 8 bytes, the u64 token; NAT_ECHORESPONSE: id 13, 16 bytes, the token and the
+    server's u64 clock tick, all little-endian (written out byte by byte here)."""
+    token = 0x0102030405060708
+    assert encode_echo_request(token) == b"\x0c\x00\x08\x00" + bytes([8, 7, 6, 5, 4, 3, 2, 1])
+    assert decode_echo_request(bytes([8, 7, 6, 5, 4, 3, 2, 1])) == token
+    response = encode_echo_response(token, 2**64 - 1)
+    assert response == b"\x0d\x00\x10\x00" + bytes([8, 7, 6, 5, 4, 3, 2, 1]) + b"\xff" * 8
+    assert decode_echo_response(response[4:]) == (token, 2**64 - 1)
+    for bad in (b"", bytes(7), bytes(9)):
+        with pytest.raises(NatNetProtocolError, match="echo request has"):
+            decode_echo_request(bad)
+    for bad in (b"", bytes(8), bytes(15), bytes(17)):
+        with pytest.raises(NatNetProtocolError, match="echo response has"):
+            decode_echo_response(bad)
 
 
 def test_connect_block_carries_the_version_at_265():
@@ -304,33 +325,35 @@ def test_fuzz_decode_message(datagram):
     assert len(payload) == len(datagram) - 4 and 0 <= message_id <= 0xFFFF
 
 
+def _server_info(version: tuple[int, int]) -> ServerInfo:
+    return ServerInfo("Motive", (3, 1, 0, 0), (*version, 0, 0), 10_000_000, 1511, False, "0.0.0.0")
+
+
 @pytest.fixture(scope="module")
 def fed_driver():
-    """A driver in its streaming state without a server; its requests go to ``peer``."""
+    """A driver in its streaming state without a server (``adopt_session``); its requests go to ``peer``."""
     peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     peer.bind(("127.0.0.1", 0))
     peer.setblocking(False)
     driver = NatNetDriver(SourceURL.parse(f"natnet://127.0.0.1:{peer.getsockname()[1]}"))
-    driver._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    driver._ip = "127.0.0.1"
-    driver.data_port = 1511
+    driver.adopt_session(_server_info(V41), _MODELDEFS[V41])
     yield driver, peer
-    driver._sock.close()
+    driver.close()
     peer.close()
 
 
-@settings(suppress_health_check=[HealthCheck.function_scoped_fixture], max_examples=300)
+@settings(suppress_health_check=[HealthCheck.function_scoped_fixture], max_examples=300, deadline=None)
 @given(
     version=st.sampled_from(VERSIONS),
-    message_id=st.sampled_from([7, 7, 7, 5, 3, 1, 8, 100, 9, 42]),
+    message_id=st.sampled_from([7, 7, 7, 5, 3, 1, 8, 13, 100, 9, 42]),
     port=st.sampled_from([1511, 1511, 1510]),
     sized_ok=st.booleans(),
     data=st.data(),
 )
 def test_fuzz_driver_counts_every_rejected_datagram(fed_driver, version, message_id, port, sized_ok, data):
     driver, peer = fed_driver
-    driver.version, driver.labels, driver.markerset = version, tuple("abcde"), "face"
-    driver._rate_requested = False
+    driver.adopt_session(_server_info(version), _MODELDEFS[version])
+    assert driver.version == version and driver.labels == tuple("abcde") and driver.markerset == "face"
     source = _MODELDEFS[version] if message_id == 5 else _FRAMES[version]
     payload = data.draw(_mutations(source))
     size = len(payload) if sized_ok else data.draw(st.integers(0, 0xFFFF))
@@ -340,8 +363,8 @@ def test_fuzz_driver_counts_every_rejected_datagram(fed_driver, version, message
     bad = driver.stats.bad_packets - before[0]
     dropped = driver.stats.dropped - before[1]
     header_ok = size == len(payload)
-    if not header_ok or (message_id == 7 and port != 1511) or message_id in (9, 42):
-        assert (frame, bad, dropped) == (None, 1, 0)
+    if not header_ok or (message_id == 7 and port != 1511) or message_id in (9, 42, 13):
+        assert (frame, bad, dropped) == (None, 1, 0)  # 13: no echo request was sent, so no response is right
     elif message_id == 7:
         assert (frame is not None) + bad + dropped == 1, "a frame is delivered, bad or dropped"
         if frame is not None:
@@ -351,6 +374,8 @@ def test_fuzz_driver_counts_every_rejected_datagram(fed_driver, version, message
         assert frame is None and bad in (0, 1)
         if not bad:  # the only marker set of the (perhaps mutated) definition was adopted
             assert isinstance(driver.markerset, str) and len(set(driver.labels)) == len(driver.labels)
+    elif message_id == 1:  # a SERVERINFO during the session must decode (a frame's bytes hardly ever do)
+        assert frame is None and bad in (0, 1)
     else:
         assert (frame, bad) == (None, 0)
     try:
@@ -362,7 +387,7 @@ def test_fuzz_driver_counts_every_rejected_datagram(fed_driver, version, message
 
 def test_driver_rejects_other_hosts(fed_driver):
     driver, _ = fed_driver
-    driver.version, driver.labels, driver.markerset = V41, tuple("abcde"), "face"
+    driver.adopt_session(_server_info(V41), _MODELDEFS[V41])
     before = driver.stats.bad_packets
     datagram = encode_message(MessageId.FRAMEOFDATA, _FRAMES[V41])
     assert driver.feed_datagram(datagram, ("10.9.9.9", 1511)) is None
@@ -370,3 +395,16 @@ def test_driver_rejects_other_hosts(fed_driver):
     frame = driver.feed_datagram(datagram, ("127.0.0.1", 1511))
     assert frame is not None and frame.seq == 3
     np.testing.assert_array_equal(frame.positions, _XYZ.astype(np.float32).astype(np.float64) * 1000.0)
+
+
+def test_adopt_session_refuses_what_a_handshake_refuses():
+    d = NatNetDriver(SourceURL.parse("natnet://127.0.0.1:9?subject=face&data_port=1511"))
+    with pytest.raises(ConnectionError, match="server streams NatNet 4.2"):
+        d.adopt_session(_server_info((4, 2)), _MODELDEFS[V41])
+    with pytest.raises(ConnectionError, match="no marker set 'face'"):
+        d.adopt_session(_server_info(V41), decode_message(encode_modeldef([("body", ("x",))], V41))[1])
+    assert not d.connected
+    d.adopt_session(_server_info(V41), _MODELDEFS[V41])
+    assert d.connected and (d.version, d.data_port, d.markerset, d.labels) == (V41, 1511, "face", tuple("abcde"))
+    d.close()
+    assert not d.connected

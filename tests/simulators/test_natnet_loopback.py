@@ -1,14 +1,16 @@
 """NatNet simulator -> natnet:// driver over loopback UDP: positions to float32 precision in mm, gaps, frame
-numbers, rate, protocol versions, subjects, keepalives, reconnects, malformed datagrams from a scripted
-server, and strict URL options."""
+numbers, rate, protocol versions, subjects, keepalives, reconnects, the echo probe (a paused server is kept,
+a silent one dropped), malformed datagrams from a scripted server, and strict URL options."""
 
 from __future__ import annotations
 
 import logging
+import re
 import socket
 import struct
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -155,28 +157,35 @@ def test_keepalives_are_sent_and_not_answered(jaw):
             d.close()
 
 
-def test_reconnects_after_the_server_restarts(jaw):
-    port, data_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+def test_a_restarted_server_streams_again(jaw):
+    """A restart with the same settings: the server answers the echo but has forgotten the client, so the
+    driver sends NAT_CONNECT again on the same connection. A restart on another data port: the SERVERINFO
+    differs, so the driver connects again from the start."""
+    port = free_port(socket.SOCK_DGRAM)
+    data_ports = [free_port(socket.SOCK_DGRAM)] * 2 + [free_port(socket.SOCK_DGRAM)]
     starts = [0, 100, 200]  # each simulator serves frames from here: frames in between are lost
 
-    def serve(start: int) -> NatNetSimulator:
-        sim = NatNetSimulator(jaw.slice(start, start + 60), port=port, data_port=data_port,
+    def serve(i: int) -> NatNetSimulator:
+        sim = NatNetSimulator(jaw.slice(starts[i], starts[i] + 60), port=port, data_port=data_ports[i],
                               options=ReplayOptions(speed=1, loop=True))
         sim.start()
         return sim
 
     sim = serve(0)
-    driver = open_source(f"natnet://127.0.0.1:{port}?timeout=0.4")
+    driver = open_source(f"natnet://127.0.0.1:{port}?timeout=0.4&idle=2")  # the echo has a second to come back
+    assert isinstance(driver, NatNetDriver)
     try:
-        for i, start in enumerate(starts):
-            frames = read_frames(driver, 5)
-            assert all(f.seq >= start for f in frames)
-            if i + 1 < len(starts):
-                sim.stop()
-                sim = serve(starts[i + 1])
-                want = i + 1
-                wait_until(lambda: driver.read(0.1) is not None and driver.stats.reconnects == want, timeout=10)  # noqa: B023
-        assert driver.stats.reconnects == 2 and driver.stats.bad_packets == 0
+        read_frames(driver, 5)
+        sim.stop()
+        sim = serve(1)
+        wait_until(lambda: (f := driver.read(0.1)) is not None and f.seq >= starts[1], timeout=10)
+        assert driver.resubscribes >= 1 and driver.stats.reconnects == 0 and driver.data_port == data_ports[0]
+        assert driver.stats.gaps >= 1  # the frames the restart lost
+        sim.stop()
+        sim = serve(2)
+        wait_until(lambda: (f := driver.read(0.1)) is not None and f.seq >= starts[2], timeout=10)
+        assert driver.stats.reconnects == 1 and driver.data_port == data_ports[2]
+        assert driver.stats.bad_packets == 0
     finally:
         driver.close()
         sim.stop()
@@ -184,16 +193,23 @@ def test_reconnects_after_the_server_restarts(jaw):
 
 # -- a scripted server sending exact bytes ----------------------------------------------------------------
 class ScriptedServer:
-    """Answers NAT_CONNECT and the model request (two labels), then sends ``datagrams`` as (from_data, bytes)."""
+    """Answers NAT_CONNECT and the model request (two labels), then sends ``datagrams`` as (from_data, bytes).
 
-    def __init__(self, datagrams: list[tuple[bool, bytes]], labels=("a", "b")) -> None:
+    ``echo(token)`` makes the answer to a NAT_ECHOREQUEST (None: not answered); the requests' tokens are read
+    here with ``struct`` from the documented layout (``<HHQ``). While ``mute`` is set, nothing is answered.
+    """
+
+    def __init__(self, datagrams: list[tuple[bool, bytes]], labels=("a", "b"),
+                 echo: Callable[[int], bytes | None] = lambda token: None) -> None:
         self.cmd = socket.socket(type=socket.SOCK_DGRAM)
         self.data = socket.socket(type=socket.SOCK_DGRAM)
         self.cmd.bind(("127.0.0.1", 0))
         self.data.bind(("127.0.0.1", 0))
         self.port = self.cmd.getsockname()[1]
-        self.datagrams, self.labels = datagrams, labels
+        self.datagrams, self.labels, self.echo = datagrams, labels, echo
         self.received: list[int] = []
+        self.echo_tokens: list[int] = []
+        self.mute = threading.Event()
         self.cmd.settimeout(0.1)
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -208,7 +224,16 @@ class ScriptedServer:
                 continue
             message_id, _ = decode_message(data)
             self.received.append(message_id)
-            if message_id == MessageId.CONNECT:
+            if self.mute.is_set():
+                continue
+            if message_id == 12:
+                ident, size, token = struct.unpack("<HHQ", data)  # fails unless the request is 12 bytes
+                assert size == 8
+                self.echo_tokens.append(token)
+                answer = self.echo(token)
+                if answer is not None:
+                    self.cmd.sendto(answer, addr)
+            elif message_id == MessageId.CONNECT:
                 self.cmd.sendto(encode_server_info(info), addr)
             elif message_id == MessageId.REQUEST_MODELDEF:
                 self.cmd.sendto(encode_modeldef([("face", self.labels)], (4, 1)), addr)
@@ -326,6 +351,112 @@ def test_server_messages_are_throttled_and_escaped(caplog):
         said = [r.getMessage() for r in caplog.records if "server says" in r.getMessage()]
         assert 1 <= len(said) <= 2  # not 200
         assert all("\n" not in m and "\x1b" not in m for m in said) and "hello\\x0aERROR" in said[0]
+    finally:
+        d.close()
+        server.close()
+
+
+# -- the echo probe: a paused server is kept, a silent one dropped ---------------------------------------------
+def _echo_datagram(token: int, ticks: int) -> bytes:
+    """NAT_ECHORESPONSE written from the documented layout: id 13, 16 bytes, token, server ticks."""
+    return struct.pack("<HHQQ", 13, 16, token, ticks)
+
+
+def test_simulator_answers_an_echo_request_as_motive(jaw):
+    """Decoded with struct from the layout: the token back, then the server's clock in 10 MHz ticks."""
+    with NatNetSimulator(jaw.slice(0, 2)) as sim, socket.socket(type=socket.SOCK_DGRAM) as s:
+        s.settimeout(5)
+        before = time.monotonic()
+        s.sendto(struct.pack("<HHQ", 12, 8, 0xDEADBEEF_01234567), ("127.0.0.1", sim.port))
+        data = s.recv(65536)
+        after = time.monotonic()
+        ident, size, token, ticks = struct.unpack("<HHQQ", data)  # raises unless exactly 20 bytes
+        assert (ident, size, token) == (13, 16, 0xDEADBEEF_01234567)
+        assert before * 1e7 - 1 <= ticks <= after * 1e7 + 1  # the arrival time on the monotonic clock
+        s.sendto(struct.pack("<HHI", 12, 4, 7), ("127.0.0.1", sim.port))  # a 4-byte token: bad, not answered
+        wait_until(lambda: sim.bad_packets == 1)
+        assert sim.echoes == 1
+
+
+def test_a_paused_motive_is_kept_over_several_idle_periods(jaw):
+    """Paused: no frames, but the echo is answered; over three idle periods the driver neither times out
+    nor reconnects, and frames come again on the same connection after the resume."""
+    with NatNetSimulator(jaw, options=ReplayOptions(speed=1, loop=True)) as sim:
+        d = open_source(f"natnet://127.0.0.1:{sim.port}?idle=2")  # a probe after 1 s: a second for the echo
+        assert isinstance(d, NatNetDriver)
+        try:
+            read_frames(d, 3)
+            sim.pause()
+            t_end = time.monotonic() + 0.5
+            while time.monotonic() < t_end:  # frames already on their way
+                d.read(0.1)
+            t_end = time.monotonic() + 3 * d.idle_limit
+            while time.monotonic() < t_end:
+                assert d.read(0.2) is None
+            assert d.stats.idle_timeouts == 0 and d.stats.reconnects == 0 and d.connected
+            assert sim.echoes >= 3 and sim.paused_frames > 0 and d.echo_rtt is not None and d.echo_rtt < 1.0
+            assert d.resubscribes >= 1 and sim.clients == 1  # NAT_CONNECT again: the same client, once
+            sim.resume()
+            read_frames(d, 3)
+            assert d.stats.reconnects == 0 and d.stats.bad_packets == 0 and sim.bad_packets == 0
+        finally:
+            d.close()
+
+
+def test_a_server_that_stops_answering_is_dropped_and_retried_with_backoff(caplog):
+    good = encode_frame(7, [("face", np.ones((2, 3)))], (4, 1))
+    server = ScriptedServer([(True, good)], echo=lambda token: _echo_datagram(token, 1))
+    d = open_source(f"natnet://127.0.0.1:{server.port}?idle=0.4&timeout=0.3")
+    try:
+        read_frames(d, 1)
+        server.mute.set()  # from now on nothing answers: not the echo, not NAT_CONNECT
+        with caplog.at_level(logging.WARNING, "visemespace.drivers.base"):
+            wait_until(lambda: d.read(0.1) is None and d.stats.connect_failures >= 4, timeout=20)
+        assert d.stats.idle_timeouts == 1 and d.stats.reconnects == 0 and not d.connected
+        assert server.received.count(12) >= 1  # the probe went out before the drop
+        delays = [float(m.group(1)) for r in caplog.records
+                  if (m := re.search(r"(?:retrying|connecting again) in ([0-9.]+) s", r.getMessage()))]
+        assert len(delays) >= 5  # the drop, then every failed attempt
+        assert delays == sorted(delays) and delays[-1] > delays[0]  # capped exponential, never reset
+        server.mute.clear()
+        wait_until(lambda: d.read(0.1) is None and d.connected and d.stats.reconnects == 1, timeout=20)
+    finally:
+        d.close()
+        server.close()
+
+
+@pytest.mark.parametrize("answer", [
+    lambda token: struct.pack("<HHQ", 13, 8, token),  # the token only: 8 bytes, not 16
+    lambda token: _echo_datagram(token ^ 1, 5),  # a token the driver never sent
+    lambda token: _echo_datagram(token, 5)[:-1],  # the header says 16 bytes, 15 follow
+], ids=["short", "wrong-token", "truncated"])
+def test_a_malformed_echo_response_is_counted_and_not_a_sign_of_life(answer):
+    good = encode_frame(7, [("face", np.ones((2, 3)))], (4, 1))
+    server = ScriptedServer([(True, good)], echo=answer)
+    d = open_source(f"natnet://127.0.0.1:{server.port}?idle=0.4")
+    assert isinstance(d, NatNetDriver)
+    try:
+        read_frames(d, 1)
+        wait_until(lambda: d.read(0.1) is None and d.stats.idle_timeouts >= 1 and d.stats.reconnects >= 1)
+        assert d.stats.bad_packets >= 1 and d.echo_rtt is None and d.resubscribes == 0
+        assert len(server.echo_tokens) >= 1
+    finally:
+        d.close()
+        server.close()
+
+
+def test_the_echo_token_round_trips_through_a_scripted_server():
+    """A well-formed answer from a server that sends no frames keeps the connection (no timeout)."""
+    server = ScriptedServer([], echo=lambda token: _echo_datagram(token, 42))
+    d = open_source(f"natnet://127.0.0.1:{server.port}?idle=2")
+    assert isinstance(d, NatNetDriver)
+    try:
+        t_end = time.monotonic() + 5
+        while time.monotonic() < t_end:
+            assert d.read(0.2) is None
+        assert d.stats.idle_timeouts == 0 and d.stats.reconnects == 0 and d.connected
+        assert len(server.echo_tokens) >= 3 and len(set(server.echo_tokens)) == len(server.echo_tokens)
+        assert d.stats.bad_packets == 0 and d.echo_rtt is not None
     finally:
         d.close()
         server.close()
