@@ -25,6 +25,7 @@ from visemespace.drivers.natnet.frames import (
     markerset_xyz,
     parse_frame,
 )
+from visemespace.drivers.natnet.messages import ServerInfo, encode_modeldef
 from visemespace.drivers.natnet.wire import (
     decode_message,
 )
@@ -41,9 +42,11 @@ def _datagram(n: int, version: tuple[int, int]) -> bytes:
 
 
 def _driver(n: int, version: tuple[int, int], data_port: int) -> NatNetDriver:
+    """A driver set up as after a handshake with a server on 127.0.0.1 sending frames from ``data_port``."""
     driver = NatNetDriver(SourceURL.parse("natnet://127.0.0.1:1"))
-    driver._ip, driver.version, driver.data_port = "127.0.0.1", version, data_port
-    driver.labels, driver.markerset = tuple(f"M{i:02d}" for i in range(n)), "face"
+    info = ServerInfo("bench", (3, 1, 0, 0), (*version, 0, 0), 10_000_000, data_port, False, "0.0.0.0")
+    labels = tuple(f"M{i:02d}" for i in range(n))
+    driver.adopt_session(info, decode_message(encode_modeldef([("face", labels)], version))[1])
     return driver
 
 
@@ -69,12 +72,16 @@ def _natnet_reference(datagram: bytes, version: tuple[int, int]) -> float | None
     return 1 / per_call(decode)
 
 
-def _feed(driver: NatNetDriver) -> Callable[[memoryview, tuple[str, int]], object]:
-    """``udp_rate``'s handler: datagrams into ``driver`` (which takes the sender's port as the data port)."""
+def _feed(
+    n: int, version: tuple[int, int], drivers: list[NatNetDriver]
+) -> Callable[[memoryview, tuple[str, int]], object]:
+    """``udp_rate``'s handler: datagrams into a driver whose data port is the sender's (known at the first
+    datagram handled: the sender is another process); the driver is appended to ``drivers`` to be closed."""
 
     def feed(data: memoryview, addr: tuple[str, int]) -> None:
-        driver.data_port = addr[1]
-        if driver.feed_datagram(bytes(data), addr) is None:
+        if not drivers:
+            drivers.append(_driver(n, version, addr[1]))
+        if drivers[0].feed_datagram(bytes(data), addr) is None:
             raise RuntimeError("the driver rejected a benchmark datagram")
 
     return feed
@@ -88,6 +95,8 @@ def main() -> None:
             payload = decode_message(datagram)[1]
             driver = _driver(n, version, 1511)
             addr = ("127.0.0.1", 1511)
+            if driver.feed_datagram(datagram, addr) is None:  # measure decoding, not rejecting
+                raise RuntimeError("the driver rejected a benchmark datagram")
             print(f" protocol {version[0]}.{version[1]}, {n} markers, {len(datagram)} B/frame")
             codec = 1 / per_call(partial(_codec, payload, version))
             feed = 1 / per_call(partial(driver.feed_datagram, datagram, addr))
@@ -95,10 +104,14 @@ def main() -> None:
             ref_k = None if ref is None else ref / 1e3
             row("parse_frame + markerset_xyz (codec)", codec / 1e3, "k/s", ref_k, "natnet 0.3.0 decode")
             row("driver.feed_datagram -> MarkerFrame (mm)", feed / 1e3, "k/s", ref_k, "natnet 0.3.0 decode")
+            driver.close()
             if ref is None:
                 print("  (natnet 0.3.0 not installed: no reference decoder)")
             bare = udp_rate(datagram, COUNT)
-            e2e = udp_rate(datagram, COUNT, _feed(_driver(n, version, 0)))
+            drivers: list[NatNetDriver] = []
+            e2e = udp_rate(datagram, COUNT, _feed(n, version, drivers))
+            for d in drivers:
+                d.close()
             row("UDP loopback recvfrom_into + feed_datagram", e2e / 1e3, "k/s", bare / 1e3, "bare recvfrom_into")
 
 
