@@ -3,7 +3,8 @@
 Three figures per marker count, each next to ``tcp_read_baseline`` of the same Data packet in the same run
 (a bare loop that only reads the packet's bytes from loopback TCP):
 
-- decode from bytes: PacketReader + the driver's packet handling on an in-memory stream (no socket);
+- decode from bytes: PacketReader + the driver's packet handling on an in-memory stream (its session adopted
+  on a socket pair that carries nothing);
 - driver over TCP: a server thread does the handshake and then sends the packet back to back; the driver
   reads MarkerFrames with ``read()``;
 - qtm-rt's own decoder (``QRTPacket(...).get_3d_markers()``) on the same bytes, for reference.
@@ -28,6 +29,7 @@ from visemespace.drivers.qtm.codec import (
     encode_command,
     encode_frame,
     encode_xml,
+    parse_parameters,
 )
 from visemespace.drivers.qtm.driver import QTMDriver
 from visemespace.drivers.urls import SourceURL
@@ -48,18 +50,22 @@ def _labels(n: int) -> tuple[str, ...]:
 
 def decode_from_bytes(packet: bytes, n_markers: int, count: int) -> float:
     driver = QTMDriver(SourceURL.parse("qtm://127.0.0.1:1"))
-    driver.labels = _labels(n_markers)
+    ours, peer = socket.socketpair()  # where the driver's commands would go (none are sent here)
+    driver.adopt_session(ours, parse_parameters(build_parameters_xml("1.25", frequency=100,
+                                                                      labels=_labels(n_markers))))
     blob = packet * 500
     reader = PacketReader()
-    pending = driver._pending
     done = 0
     t0 = time.perf_counter()
-    while done < count:
-        for ptype, payload in reader.data_received(blob):
-            driver.feed_packet(ptype, payload)
-        done += len(pending)
-        pending.clear()
-    return done / (time.perf_counter() - t0)
+    try:
+        while done < count:
+            for ptype, payload in reader.data_received(blob):
+                if driver.feed_packet(ptype, payload) is not None:
+                    done += 1
+        return done / (time.perf_counter() - t0)
+    finally:
+        driver.close()
+        peer.close()
 
 
 def qtm_rt_decode(packet: bytes, count: int) -> float:

@@ -15,7 +15,7 @@ simulator the same surface, which ``visemespace simulate`` (and tests) rely on:
 - ``serve_forever()``: ``start()`` if needed, block until ``stop()`` from another thread, Ctrl-C, or every
   worker loop returned (a sender such as OSC or serial has nothing left to do at the end of the recording;
   a server keeps accepting clients), then ``stop()``.
-- ``where``: one line for the CLI saying where it serves.
+- ``where``: one line for the CLI saying where it serves; ``address``: what ``start()`` returned, None before.
 - A context manager: ``with Sim(rec) as sim:`` starts and stops it.
 """
 
@@ -52,7 +52,7 @@ class Simulator:
     """Base class of the protocol simulators; see the module docstring for the contract.
 
     Thread safety: ``start()`` and ``serve_forever()`` belong to the thread that owns the simulator;
-    ``stop()``, ``wait()``, ``finished``, ``error`` and ``where`` may be used from any thread, including a
+    ``stop()``, ``wait()``, ``finished``, ``error``, ``address`` and ``where`` may be used from any thread, including a
     worker thread (a thread never joins itself). A ``stop()`` that races a ``start()`` in another thread
     waits for it to finish, then stops what it started; a ``start()`` after that raises. Subclass loops
     must return soon after ``self._stop`` is set, or after ``_interrupt()`` closed what they block on.
@@ -96,6 +96,11 @@ class Simulator:
     def where(self) -> str:
         """Where it serves, in one line (for the CLI)."""
         raise NotImplementedError
+
+    @property
+    def address(self) -> int | str | None:
+        """What ``start()`` returned (the port or the device path); None until it has opened them."""
+        return self._address
 
     def _recording_ended(self) -> None:
         """Called by a replay loop whose frames ran out: ``finished``, unless ``stop()`` cut it short."""

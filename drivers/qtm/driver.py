@@ -23,6 +23,9 @@ the frame rate), then ``StreamFrames``. ``t_source`` is the data packet's micros
 logs it, and asks for the stream again when an event says a capture or RT-from-file playback started.
 A malformed packet is counted in ``stats.bad_packets`` and dropped; a stream whose framing is lost is
 reconnected (the ``Driver`` base does the backoff).
+
+``adopt_session(sock, parameters)`` sets a driver up on a socket whose handshake happened elsewhere, to feed
+it packets with ``feed_packet`` (tests, benchmarks, captured streams).
 """
 
 from __future__ import annotations
@@ -166,6 +169,26 @@ class QTMDriver(Driver):
             self.url.raw, self.version, len(self.labels), self.rate, self.stream_command,
         )
 
+    def adopt_session(self, sock: socket.socket, parameters: Parameters) -> None:
+        """Stream on ``sock`` as if the handshake had happened and GetParameters had answered ``parameters``
+        (labels, rate, version): ``feed_packet`` then decodes that stream, and the commands the driver sends
+        (GetParameters when labels change, StreamFrames after a new measurement) go out on ``sock``. For
+        tests, benchmarks and captured streams; ``close()`` closes ``sock``."""
+        if self._sock is not None:
+            self._disconnect()
+        self._sock = sock
+        self._reader = PacketReader()
+        self._pending.clear()
+        self._params_requested = False
+        try:
+            self._apply_parameters(parameters)
+        except QTMProtocolError as exc:
+            self._disconnect()
+            raise ConnectionError(f"parameters refused: {exc}") from None
+        self.version = parameters.version
+        self._streaming = self.measuring = True
+        self._on_connected()
+
     def _negotiate(self, deadline: float) -> str:
         first = self.requested_version
         tries = [first]
@@ -220,11 +243,16 @@ class QTMDriver(Driver):
                     if i + 1 < len(packets):  # put back what follows the reply
                         self._requeue(packets[i + 1 :])
                     return ptype, decode_string(payload)
-                self.feed_packet(ptype, payload)
+                self._take(ptype, payload)
 
     def _requeue(self, packets: list[tuple[int, bytes]]) -> None:
         for ptype, payload in packets:
-            self.feed_packet(ptype, payload)
+            self._take(ptype, payload)
+
+    def _take(self, ptype: int, payload: bytes) -> None:
+        frame = self.feed_packet(ptype, payload)
+        if frame is not None:
+            self._pending.append(frame)
 
     def _receive(self, deadline: float) -> MarkerFrame | None:
         while True:
@@ -236,16 +264,16 @@ class QTMDriver(Driver):
             if packets is None:
                 return None
             for ptype, payload in packets:
-                self.feed_packet(ptype, payload)
+                self._take(ptype, payload)
 
-    def feed_packet(self, ptype: int, payload: bytes) -> None:
-        """Handle one packet from the server; a malformed one is counted and dropped (never raises it)."""
+    def feed_packet(self, ptype: int, payload: bytes) -> MarkerFrame | None:
+        """Handle one packet from the server: the frame it carries, or None. A malformed one is counted and
+        dropped (never raises it)."""
         try:
             if ptype == PacketType.DATA:
                 frame = self._decode_frame(payload)
                 if frame is not None:
-                    self._pending.append(frame)
-                    return  # the base marks the connection alive when it delivers the frame
+                    return frame  # the base marks the connection alive when it delivers the frame
             elif ptype == PacketType.EVENT:
                 self._on_event(decode_event(payload))
             elif ptype == PacketType.NO_MORE_DATA:
@@ -266,6 +294,7 @@ class QTMDriver(Driver):
             self.stats.bad_packets += 1
             self.throttle.warning("%s: dropped a bad packet (%s); %d so far", self.url.raw, exc,
                                   self.stats.bad_packets)
+        return None
 
     def _decode_frame(self, payload: bytes) -> MarkerFrame | None:
         packet = parse_data(payload)

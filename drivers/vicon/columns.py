@@ -59,11 +59,11 @@ class MarkerColumns:
         sid = np.array(sids, np.uint64)
         mid = np.array(mids, np.uint64)
         cols = np.arange(len(labels), dtype=np.intp)
-        self.dense: np.ndarray | None = None  # [subject id, marker id] -> column, -1 for none
+        self._dense: np.ndarray | None = None  # [subject id, marker id] -> column, -1 for none
         if len(labels) and (int(sid.max()) + 1) * (int(mid.max()) + 1) <= DENSE_CELLS:
             dense = np.full((int(sid.max()) + 1, int(mid.max()) + 1), -1, np.intp)
             dense[sid[::-1].astype(np.intp), mid[::-1].astype(np.intp)] = cols[::-1]  # first wins
-            self.dense = dense
+            self._dense = dense
         keys = (sid << np.uint64(32)) | mid
         order = np.argsort(keys, kind="stable")
         self._keys, self._cols = keys[order], cols[order]
@@ -73,11 +73,11 @@ class MarkerColumns:
         """Column of each (subject, marker) id pair, -1 for a pair that has no label. Shapes (k,) -> (k,)."""
         if not len(self._keys):
             return np.full(len(s), -1, np.intp)
-        if self.dense is not None:
-            ns, nm = self.dense.shape
+        if self._dense is not None:
+            ns, nm = self._dense.shape
             inside = (s < ns) & (m < nm)
             col = np.full(len(s), -1, np.intp)
-            col[inside] = self.dense[s[inside].astype(np.intp), m[inside].astype(np.intp)]
+            col[inside] = self._dense[s[inside].astype(np.intp), m[inside].astype(np.intp)]
             return col
         keys = (s.astype(np.uint64) << np.uint64(32)) | m.astype(np.uint64)
         at = np.minimum(np.searchsorted(self._keys, keys), len(self._keys) - 1)

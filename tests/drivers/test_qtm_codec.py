@@ -301,13 +301,15 @@ def test_fuzz_decoders_raise_only_protocol_errors(payload):
 
 @pytest.fixture(scope="module")
 def fed_driver():
+    """A driver streaming on one end of a socket pair (``adopt_session``); its commands come out of the other."""
     a, b = socket.socketpair()
     b.setblocking(False)
     driver = QTMDriver(SourceURL.parse("qtm://127.0.0.1:1?components=3dres,3dnolabels"))
-    driver._sock = a
-    driver.labels = ("m1", "m2", "m3", "m4", "m5")
+    labels = ("m1", "m2", "m3", "m4", "m5")
+    driver.adopt_session(a, parse_parameters(build_parameters_xml("1.25", frequency=100, labels=labels)))
+    assert driver.labels == labels and driver.rate == 100 and driver.connected
     yield driver, b
-    a.close()
+    driver.close()
     b.close()
 
 
@@ -315,20 +317,20 @@ def fed_driver():
 @given(ptype=st.sampled_from([3, 3, 3, 4, 6, 2, 0, 1, 5, 9, 77]), payload=_mutations())
 def test_fuzz_driver_counts_every_rejected_packet(fed_driver, ptype, payload):
     driver, peer = fed_driver
-    driver._pending.clear()
     before = (driver.stats.bad_packets, driver.stats.dropped)
-    driver.feed_packet(ptype, payload)  # must not raise
-    with_frame = len(driver._pending)
+    frame = driver.feed_packet(ptype, payload)  # must not raise
+    with_frame = frame is not None
     bad = driver.stats.bad_packets - before[0]
     dropped = driver.stats.dropped - before[1]
     if ptype == 3:
         assert with_frame + bad + dropped == 1, "a data packet is either a frame, a bad packet or dropped"
-        if with_frame:
-            frame = driver._pending[0]
+        if frame is not None:
             assert frame.positions.shape == (5, 3)
             assert (frame.valid == np.isfinite(frame.positions).all(axis=1)).all()
-    elif ptype not in (0, 1, 2, 4, 6):
-        assert bad == 1
+    else:
+        assert frame is None
+        if ptype not in (0, 1, 2, 4, 6):
+            assert bad == 1
     try:
         while peer.recv(65536):  # drain the GetParameters requests the driver sent
             pass

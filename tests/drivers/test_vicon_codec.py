@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import struct
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from visemespace.drivers.urls import SourceURL, SourceURLError
+from visemespace.drivers.vicon.columns import DENSE_CELLS
 from visemespace.drivers.vicon.driver import ViconDriver
 from visemespace.drivers.vicon.objects import (
     TC_NTSC,
@@ -284,8 +286,31 @@ def test_huge_ids_use_the_sorted_lookup() -> None:
         (LABELED_RECONS, recons([(4_000_000_000, 3_000_000, (1, 2, 3))])),
     ]
     s = ViconStream(None)
-    f = s.handle(packet_body(statics + dyn), 0.0).frame
-    assert s.columns.dense is None and f is not None and list(f.positions[0]) == [1, 2, 3]
+    f = s.handle(packet_body(statics + dyn), 0.0).frame  # a dense table would need 1.2e16 cells
+    assert f is not None and list(f.positions[0]) == [1, 2, 3]
+
+
+def test_ids_just_past_the_dense_limit_cost_no_table() -> None:
+    """Ids whose (subject x marker) table would just exceed DENSE_CELLS (8 MB of intp) are looked up by the
+    sorted search: handling the SubjectInfo allocates far less than that table, and the frame is right."""
+    sid, mid = 1025, 1024  # (1025 + 1) * (1024 + 1) cells > 1 << 20
+    assert (sid + 1) * (mid + 1) > DENSE_CELLS
+    statics = [(SUBJECT_INFO, encode_subject_info(SubjectInfo(sid, "S", ((mid, "x"), (1, "y")))))]
+    dyn = [
+        (FRAME_INFO, encode_u32(0)),
+        (LABELED_RECONS, recons([(sid, 1, (4, 5, 6)), (sid, mid, (1, 2, 3)), (sid, 7, (9, 9, 9))])),
+    ]
+    body = packet_body(statics + dyn)
+    s = ViconStream(None)
+    tracemalloc.start()
+    try:
+        f = s.handle(body, 0.0).frame
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert f is not None and f.labels == ("x", "y")
+    np.testing.assert_array_equal(f.positions, [[1, 2, 3], [4, 5, 6]])  # marker 7 has no label: not placed
+    assert peak < DENSE_CELLS * np.dtype(np.intp).itemsize // 8
 
 
 def test_frame_without_frame_info_is_rejected_and_nothing_applied() -> None:

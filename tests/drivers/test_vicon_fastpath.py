@@ -181,6 +181,13 @@ def test_simulator_stream(quality: bool) -> None:
 def test_simulator_packets_match_the_generic_encoders() -> None:
     pos = np.array([[1.0, 2.0, 3.0], [np.nan, 0.0, 0.0], [4.0, 5.0, 6.0]])
     rec = Recording(("a", "b", "c"), pos[None], 100.0, "mm", name="Face")
+    face = SubjectInfo(1, "Face", ((1, "a"), (2, "b"), (3, "c")), (Segment(0, 1, "Face"),), ((1, 1), (2, 1), (3, 1)))
+    statics_objects = [
+        (STREAM_INFO, encode_stream_info(1_350_000)),  # 100 Hz in the 135 MHz clock
+        (APPLICATION_INFO, encode_application_info(True)),  # axis_up="y"
+        (SUBJECT_INFO, encode_subject_info(face)),  # one subject named after the recording, ids 1..3
+    ]
+    quality_objects = [(OBJECT_QUALITY, encode_object_quality(1, 1.0))]
     for quality in (False, True):
         sim = ViconSimulator(rec, object_quality=quality, axis_up="y")
         for statics in (True, False):
@@ -192,11 +199,11 @@ def test_simulator_packets_match_the_generic_encoders() -> None:
                 (LABELED_RECONS, encode_labeled_recons(records)),
                 (UNLABELED_RECONS, encode_unlabeled_recons(np.zeros(0, UNLABELED_RECON))),
             ]
-            prefix = (sim._statics if statics else []) + (sim._quality if quality else [])
+            prefix = (statics_objects if statics else []) + (quality_objects if quality else [])
             table: dict[int, int] = {}
             for e, _ in prefix + dynamic + [(LATENCY_INFO, b"")]:
                 table[e] = table.get(e, 0) + 1
-            unchanged = {e for e, _ in sim._statics} if quality and not statics else set()
+            unchanged = {e for e, _ in statics_objects} if quality and not statics else set()
             want = prefix + dynamic
             assert [(e, bytes(p)) for e, p in got[: len(want)]] == want
             lat_enum, lat = got[len(want)]

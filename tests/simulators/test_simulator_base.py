@@ -77,7 +77,7 @@ def test_serve_forever_returns_after_stop_from_another_thread(protocol):
     thread = threading.Thread(target=sim.serve_forever)
     thread.start()
     try:
-        wait_until(lambda: sim._address is not None)  # started (a stop during start() would wait anyway)
+        wait_until(lambda: sim.address is not None)  # started (a stop during start() would wait anyway)
     finally:
         sim.stop()
         thread.join(timeout=10)
