@@ -290,7 +290,9 @@ class Pipeline:
             positions: (B, len(model.labels), 3) float64 in ``model.labels`` order, NaN = missing.
             t: (B,) the frames' times in seconds, non-decreasing (a restarted clock: call :meth:`reset`).
         Returns:
-            a new :class:`BatchResult` (not reused).
+            a new :class:`BatchResult` (not reused). Afterwards the single-frame state is the last frame's, as
+            if it had gone through :meth:`process`: the :class:`FrameResult` that ``process`` returns (and
+            reuses), :meth:`face`, :meth:`head_pose`, :meth:`stabilised`.
         """
         pos = np.asarray(positions, dtype=np.float64)
         nb = pos.shape[0]

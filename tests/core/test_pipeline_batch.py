@@ -105,15 +105,19 @@ def test_batches_of_fixed_size_equal_one_by_one(take: str, size: int, request: p
     _assert_same(ref, batched(model, pos, t, list(range(size, len(pos), size))))
 
 
+@pytest.fixture(scope="module")
+def jaw_one_by_one(jaw: tuple[Model, np.ndarray, np.ndarray]) -> Frames:
+    """The jaw take through process() frame by frame, computed once for every example below."""
+    return one_by_one(*jaw)
+
+
 @settings(max_examples=15, deadline=None)
 @given(cuts=st.lists(st.integers(min_value=1, max_value=599), max_size=25))
-def test_random_batch_splits_equal_one_by_one(jaw: tuple[Model, np.ndarray, np.ndarray], cuts: list[int]) -> None:
+def test_random_batch_splits_equal_one_by_one(
+    jaw: tuple[Model, np.ndarray, np.ndarray], jaw_one_by_one: Frames, cuts: list[int]
+) -> None:
     model, pos, t = jaw
-    ref = getattr(test_random_batch_splits_equal_one_by_one, "_ref", None)
-    if ref is None:
-        ref = one_by_one(model, pos, t)
-        test_random_batch_splits_equal_one_by_one._ref = ref  # type: ignore[attr-defined]
-    _assert_same(ref, batched(model, pos, t, cuts))
+    _assert_same(jaw_one_by_one, batched(model, pos, t, cuts))
 
 
 def test_mixing_process_and_process_batch_carries_the_head_state(jaw) -> None:
@@ -122,9 +126,10 @@ def test_mixing_process_and_process_batch_carries_the_head_state(jaw) -> None:
     pipe = Pipeline(model, hold_time=0.05)
     got: Frames = []
     i = 0
+    single = None
     for n in [1, 80, 1, 1, 120, 3, 195, 199]:  # the whole head goes missing across these boundaries
         if n == 1:
-            r = pipe.process(pos[i], float(t[i]))
+            single = r = pipe.process(pos[i], float(t[i]))
             got.append((r.faps.tolist(), r.pcs.tolist(), r.head, r.filled, r.residual, r.head_residual,
                         r.clamped))
         else:
@@ -132,8 +137,15 @@ def test_mixing_process_and_process_batch_carries_the_head_state(jaw) -> None:
         i += n
     assert i == len(pos)
     _assert_same(ref, got)
-    last = pipe.process_batch(pos[-2:], t[-2:] + 100.0)  # the single-frame result mirrors the last row
-    assert pipe._result.faps.tolist() == last.faps[-1].tolist() and pipe._result.head == last.head[-1]
+    # After a batch the single-frame state is the last row's: the FrameResult process() returned (and
+    # reuses), face() and head_pose(). BATCH_MIN + 3 frames take the batch path, not process() per frame.
+    assert single is not None
+    last = pipe.process_batch(pos[-BATCH_MIN - 3 :], t[-BATCH_MIN - 3 :] + 100.0)
+    assert single.faps.tolist() == last.faps[-1].tolist() and single.head == last.head[-1]
+    assert single.pcs.tolist() == last.pcs[-1].tolist() and single.filled == last.filled[-1]
+    assert single.clamped == last.clamped[-1]
+    np.testing.assert_array_equal(pipe.face(), model.faces(last.pcs[-1]))
+    np.testing.assert_array_equal(pipe.head_pose(), last.pose[-1])
 
 
 def batched_on(pipe: Pipeline, pos: np.ndarray, t: np.ndarray) -> Frames:
