@@ -61,7 +61,7 @@ def test_python_osc_server_receives_the_frames() -> None:
     try:
         blend = np.linspace(0, 1, N_SHAPES)
         for _ in range(2):
-            pub.send_frame(pub._t0 + 0.5, blend)  # noqa: SLF001 - t relative to the publisher's start
+            pub.send_frame(pub.t0 + 0.5, blend)  # /VMC/Ext/T counts from the publisher's start
         from tests.helpers import wait_until
 
         wait_until(lambda: sum(a == "/VMC/Ext/Blend/Apply" for a, _ in got) == 2)
@@ -70,6 +70,8 @@ def test_python_osc_server_receives_the_frames() -> None:
         server.shutdown()
         server.server_close()
         thread.join(5)
+    times = [args for a, args in got if a == "/VMC/Ext/T"]  # (t0 + 0.5) - t0 in float64, sent as float32
+    assert len(times) == 2 and all(len(x) == 1 and x[0] == pytest.approx(0.5, abs=1e-6) for x in times)
     vals = [args for a, args in got if a == "/VMC/Ext/Blend/Val"][:52]
     assert [v[0] for v in vals] == list(SHAPES)
     np.testing.assert_allclose([v[1] for v in vals], np.linspace(0, 1, 52), atol=1e-7)

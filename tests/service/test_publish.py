@@ -45,6 +45,34 @@ def _recv(sock: zmq.Socket, timeout_ms: int = 5000) -> list[bytes]:
     return sock.recv_multipart()
 
 
+def _joined_sub(ctx: zmq.Context, pub: ZmqPublisher) -> zmq.Socket:
+    """A subscriber to ``pub`` that has joined (PUB/SUB joins asynchronously: status probes until one arrives),
+    with the probes drained."""
+    sub = _sub(ctx, pub.endpoint)
+
+    def got() -> list[bytes] | None:
+        pub.send_status({"probe": True})
+        return sub.recv_multipart() if sub.poll(20) else None
+
+    wait_until(got, timeout=10)
+    pub.send_status({"joined": True})
+    while msgpack.unpackb(_recv(sub)[1]).get("joined") is None:
+        pass
+    return sub
+
+
+def _faps_until_end(sub: zmq.Socket, pub: ZmqPublisher) -> list[list[bytes]]:
+    """The ``fap`` messages that arrive before an end marker sent now (a status message) on ``sub``."""
+    pub.send_status({"end": True})
+    faps = []
+    while True:
+        parts = _recv(sub)
+        if parts[0] == b"status" and msgpack.unpackb(parts[1]).get("end"):
+            return faps
+        if parts[0] == b"fap":
+            faps.append(parts)
+
+
 def test_fap_message_is_the_documented_map() -> None:
     m = fap_message(7, None, 1.5, 1.6, (3, 5), [10, -20], [0.5, 1.0], "held", ("a",), 0.25, clamped=1)
     assert m == {
@@ -256,13 +284,10 @@ def test_streamed_fap_file_reads_with_the_core_reader(tmp_path: Path) -> None:
 
 
 def test_composed_fap_payload_is_byte_identical_to_packing_fap_message(ctx: zmq.Context) -> None:
-    """send_frame assembles the payload from pre-packed pieces; the bytes must be packb(fap_message(...))."""
-    import msgpack
-    import numpy as np
-
+    """send_frame assembles the payload from pre-packed pieces; the bytes a subscriber receives must be
+    packb(fap_message(...))."""
     pub = ZmqPublisher("tcp://127.0.0.1:0", hwm=0, context=ctx)
-    sent: list[bytes] = []
-    pub._send = lambda data, flags: sent.append(bytes(data))
+    sub = _joined_sub(ctx, pub)
     try:
         rng = np.random.default_rng(5)
         numbers = tuple(range(3, 69))
@@ -275,21 +300,19 @@ def test_composed_fap_payload_is_byte_identical_to_packing_fap_message(ctx: zmq.
             t_pub = pub.send_frame(seq, t_source, t_recv, numbers, faps.tolist(), pcs, head, filled, res)
             want = msgpack.packb(fap_message(seq, t_source, t_recv, t_pub, numbers, faps.tolist(), pcs, head,
                                              filled, res), use_bin_type=True)
-            assert sent[-2] == b"fap" and sent[-1] == want
+            assert _faps_until_end(sub, pub) == [[b"fap", want]]
         with pytest.raises(ValueError):
             pub.send_frame(1, None, 0.0, numbers, [1, 2], [], "ok", (), 0.0)
+        assert _faps_until_end(sub, pub) == []  # nothing went out for the refused frame
     finally:
+        sub.close(0)
         pub.close()
 
 
 @pytest.mark.parametrize("batch", [2, 8, 50])
 def test_send_frames_sends_the_bytes_of_send_frame(ctx: zmq.Context, batch: int) -> None:
-    import msgpack
-    import numpy as np
-
     pub = ZmqPublisher("tcp://127.0.0.1:0", hwm=0, context=ctx)
-    sent: list[bytes] = []
-    pub._send = lambda data, flags: sent.append(bytes(data))
+    sub = _joined_sub(ctx, pub)
     try:
         rng = np.random.default_rng(batch)
         numbers = tuple(range(3, 69))
@@ -299,13 +322,15 @@ def test_send_frames_sends_the_bytes_of_send_frame(ctx: zmq.Context, batch: int)
         filled = [(), ("a", "b")] * batch
         t_pubs = pub.send_frames(list(range(batch)), [None, 1.5] * batch, [1.7e9 + i for i in range(batch)],
                                  numbers, faps, pcs, heads, filled, [0.25 * i for i in range(batch)])
-        assert len(sent) == 2 * batch and pub.sent == batch
+        got = _faps_until_end(sub, pub)
+        assert len(got) == batch and pub.sent == batch
         for i in range(batch):
             want = msgpack.packb(fap_message(i, [None, 1.5][i % 2], 1.7e9 + i, t_pubs[i], numbers,
                                              faps[i].tolist(), pcs[i], heads[i], filled[i], 0.25 * i),
                                  use_bin_type=True)
-            assert sent[2 * i] == b"fap" and sent[2 * i + 1] == want, i
+            assert got[i] == [b"fap", want], i
     finally:
+        sub.close(0)
         pub.close()
 
 

@@ -152,7 +152,7 @@ def test_startup_errors_are_clear(zmq_ctx, animface_model, tmp_path: Path) -> No
                          config=clash, model=animface_model, driver=ListDriver(("a",), np.zeros((1, 1, 3))))
         with pytest.raises(OSError, match="Address already in use"):
             second.start()
-        assert not any(t.is_alive() for t in second._threads)
+        assert second.wait(timeout=0)  # every thread it started has ended
         # the control port taken instead: the worker had started and must end too
         clash = make_config(control=ControlConfig(endpoint=first.endpoints["control"]))
         third = Service(context=zmq_ctx,
@@ -160,7 +160,7 @@ def test_startup_errors_are_clear(zmq_ctx, animface_model, tmp_path: Path) -> No
         t0 = time.monotonic()
         with pytest.raises(OSError, match="cannot bind the control socket"):
             third.start()
-        assert not any(t.is_alive() for t in third._threads) and time.monotonic() - t0 < 5
+        assert third.wait(timeout=0) and time.monotonic() - t0 < 5
     finally:
         assert first.stop(), "service threads still running after stop()"
 

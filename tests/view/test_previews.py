@@ -54,7 +54,7 @@ def test_fap_rows_merge_identical_twins() -> None:
 
 def test_figures_have_titles_units_and_zero_lines(model: Model) -> None:
     fig = modes_figure(model, 2, name="jaw-model.npz")
-    assert "jaw-model.npz" in fig._suptitle.get_text() and model.layout_name in fig._suptitle.get_text()
+    assert "jaw-model.npz" in fig.get_suptitle() and model.layout_name in fig.get_suptitle()
     face_axes = fig.axes[:4]
     assert all("mm" in ax.get_xlabel() and "mm" in ax.get_ylabel() for ax in face_axes)
     labels = [t.get_text() for t in fig.legends[0].get_texts()]
@@ -65,7 +65,7 @@ def test_figures_have_titles_units_and_zero_lines(model: Model) -> None:
     t = np.arange(100) / 60.0
     values = np.stack([np.sin(t) * 500, np.cos(t) * 20, np.cos(t) * 20], axis=1).astype(int)
     fig = faps_figure(t, [3, 4, 51], values, show=[3, 4, 51], title="take.c3d, model m.npz")
-    assert fig._suptitle.get_text() == "FAP tracks: take.c3d, model m.npz"
+    assert fig.get_suptitle() == "FAP tracks: take.c3d, model m.npz"
     assert len(fig.axes) == 2 and fig.axes[1].get_title(loc="left").startswith("4/51 ")
     for ax in fig.axes:
         assert ax.get_ylabel() == "FAP units"
