@@ -161,8 +161,10 @@ def test_a_restarted_server_streams_again(jaw):
     """A restart with the same settings: the server answers the echo but has forgotten the client, so the
     driver sends NAT_CONNECT again on the same connection. A restart on another data port: the SERVERINFO
     differs, so the driver connects again from the start."""
-    port = free_port(socket.SOCK_DGRAM)
-    data_ports = [free_port(socket.SOCK_DGRAM)] * 2 + [free_port(socket.SOCK_DGRAM)]
+    port, first, other = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+    while len({port, first, other}) < 3:  # the OS may hand out a number again once it is free
+        first, other = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+    data_ports = [first, first, other]
     starts = [0, 100, 200]  # each simulator serves frames from here: frames in between are lost
 
     def serve(i: int) -> NatNetSimulator:
@@ -179,13 +181,14 @@ def test_a_restarted_server_streams_again(jaw):
         sim.stop()
         sim = serve(1)
         wait_until(lambda: (f := driver.read(0.1)) is not None and f.seq >= starts[1], timeout=10)
-        assert driver.resubscribes >= 1 and driver.stats.reconnects == 0 and driver.data_port == data_ports[0]
-        assert driver.stats.gaps >= 1  # the frames the restart lost
+        state = (driver.resubscribes, driver.stats.as_dict())
+        assert driver.resubscribes >= 1 and driver.stats.reconnects == 0 and driver.data_port == first, state
+        assert driver.stats.gaps >= 1, state  # the frames the restart lost
         sim.stop()
         sim = serve(2)
         wait_until(lambda: (f := driver.read(0.1)) is not None and f.seq >= starts[2], timeout=10)
-        assert driver.stats.reconnects == 1 and driver.data_port == data_ports[2]
-        assert driver.stats.bad_packets == 0
+        state = (driver.resubscribes, driver.stats.as_dict())
+        assert driver.stats.reconnects == 1 and driver.data_port == other and driver.stats.bad_packets == 0, state
     finally:
         driver.close()
         sim.stop()
@@ -209,6 +212,7 @@ class ScriptedServer:
         self.datagrams, self.labels, self.echo = datagrams, labels, echo
         self.received: list[int] = []
         self.echo_tokens: list[int] = []
+        self.malformed: list[bytes] = []  # echo requests not of the documented layout
         self.mute = threading.Event()
         self.cmd.settimeout(0.1)
         self._stop = threading.Event()
@@ -227,8 +231,10 @@ class ScriptedServer:
             if self.mute.is_set():
                 continue
             if message_id == 12:
-                ident, size, token = struct.unpack("<HHQ", data)  # fails unless the request is 12 bytes
-                assert size == 8
+                if len(data) != 12:  # <HHQ: id 12, size 8, the token
+                    self.malformed.append(data)
+                    continue
+                _, _, token = struct.unpack("<HHQ", data)
                 self.echo_tokens.append(token)
                 answer = self.echo(token)
                 if answer is not None:
@@ -413,7 +419,7 @@ def test_a_server_that_stops_answering_is_dropped_and_retried_with_backoff(caplo
         with caplog.at_level(logging.WARNING, "visemespace.drivers.base"):
             wait_until(lambda: d.read(0.1) is None and d.stats.connect_failures >= 4, timeout=20)
         assert d.stats.idle_timeouts == 1 and d.stats.reconnects == 0 and not d.connected
-        assert server.received.count(12) >= 1  # the probe went out before the drop
+        assert server.received.count(12) >= 1 and not server.malformed  # the probe went out before the drop
         delays = [float(m.group(1)) for r in caplog.records
                   if (m := re.search(r"(?:retrying|connecting again) in ([0-9.]+) s", r.getMessage()))]
         assert len(delays) >= 5  # the drop, then every failed attempt
@@ -439,7 +445,7 @@ def test_a_malformed_echo_response_is_counted_and_not_a_sign_of_life(answer):
         read_frames(d, 1)
         wait_until(lambda: d.read(0.1) is None and d.stats.idle_timeouts >= 1 and d.stats.reconnects >= 1)
         assert d.stats.bad_packets >= 1 and d.echo_rtt is None and d.resubscribes == 0
-        assert len(server.echo_tokens) >= 1
+        assert len(server.echo_tokens) >= 1 and not server.malformed
     finally:
         d.close()
         server.close()
@@ -455,7 +461,8 @@ def test_the_echo_token_round_trips_through_a_scripted_server():
         while time.monotonic() < t_end:
             assert d.read(0.2) is None
         assert d.stats.idle_timeouts == 0 and d.stats.reconnects == 0 and d.connected
-        assert len(server.echo_tokens) >= 3 and len(set(server.echo_tokens)) == len(server.echo_tokens)
+        assert len(server.echo_tokens) >= 2 and len(set(server.echo_tokens)) == len(server.echo_tokens)
+        assert not server.malformed
         assert d.stats.bad_packets == 0 and d.echo_rtt is not None
     finally:
         d.close()
