@@ -13,12 +13,12 @@ URL format: ``natnet://HOST[:PORT][?subject=NAME&version=4.1&data_port=1511&time
 - ``timeout``: seconds allowed for the handshake (default 3).
 - ``idle``: seconds without any good datagram from the server before the driver takes it as gone and
   connects again (``stats.idle_timeouts``; default: ``timeout``); ``auto`` = 100 frame periods, at least
-  2 s; ``off``. Half-way through, the driver sends NAT_ECHOREQUEST; Motive answers it even when it streams
-  no frames (paused, no take playing), and the answer keeps the connection. When the server answers but
-  still sends no frames, the next probe also sends NAT_CONNECT again (``resubscribes``), so a Motive that
-  restarted and forgot its unicast clients streams to this one again; a SERVERINFO that then differs from
-  the first (another data port, version ...) makes the driver connect again from the start. See
-  :mod:`..base`.
+  2 s; ``off``. Half-way through, the driver sends NAT_ECHOREQUEST, a command-port exchange that does not
+  depend on streaming, so a Motive that streams no frames (paused, no take playing) answers it, and the
+  answer keeps the connection. When the server answers but still sends no frames, the next probe also
+  sends NAT_CONNECT again (``resubscribes``), so a Motive that restarted and forgot its unicast clients
+  streams to this one again; a SERVERINFO that then differs from the first (another data port, version
+  ...) makes the driver connect again from the start. See :mod:`..base`.
 - ``keepalive``: seconds between NAT_KEEPALIVE messages while streaming (default 1; the server does not
   answer them).
 
@@ -269,8 +269,8 @@ class NatNetDriver(Driver):
             sock.close()
 
     def _probe(self) -> None:
-        """Nothing for half the idle timeout: NAT_ECHOREQUEST, which Motive answers even when it streams no
-        frames; its token is the send time in monotonic nanoseconds. After an answered probe and still no
+        """Nothing for half the idle timeout: NAT_ECHOREQUEST, answered on the command port whether or not
+        frames stream; its token is the send time in monotonic nanoseconds. After an answered probe and still no
         frame, NAT_CONNECT goes out too (see the module docstring)."""
         if self._answered:
             self.resubscribes += 1
