@@ -203,13 +203,15 @@ class NatNetSimulator(Simulator):
 
     def _publish(self, seq: int, t: float, positions: np.ndarray) -> None:
         now = time.monotonic()
+        paused = self._paused.is_set()
         with self._lock:
-            self._latest = (seq, t, positions)
+            if not paused:  # paused, REQUEST_FRAMEOFDATA keeps getting the frame of the pause
+                self._latest = (seq, t, positions)
             for addr in [a for a, c in self._clients.items() if now - c.last_seen > self.client_timeout]:
                 log.info("natnet simulator: client %s silent for %.1f s, forgotten", addr, self.client_timeout)
                 del self._clients[addr]
             clients = [(c.addr, c.version) for c in self._clients.values()]
-        if self._paused.is_set():
+        if paused:
             self.paused_frames += 1
             return
         cache: dict[tuple[int, int], bytes] = {}

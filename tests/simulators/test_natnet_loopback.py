@@ -4,6 +4,7 @@ a silent one dropped), malformed datagrams from a scripted server, and strict UR
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import re
 import socket
@@ -382,6 +383,37 @@ def test_simulator_answers_an_echo_request_as_motive(jaw):
         s.sendto(struct.pack("<HHI", 12, 4, 7), ("127.0.0.1", sim.port))  # a 4-byte token: bad, not answered
         wait_until(lambda: sim.bad_packets == 1)
         assert sim.echoes == 1
+
+
+def test_a_paused_simulator_sends_no_frames_and_serves_the_frame_of_the_pause(jaw):
+    with NatNetSimulator(jaw, options=ReplayOptions(speed=1, loop=True)) as sim, \
+            socket.socket(type=socket.SOCK_DGRAM) as s:
+        s.settimeout(5)
+        s.sendto(encode_connect((4, 1)), ("127.0.0.1", sim.port))
+        assert decode_message(s.recv(65536))[0] == MessageId.SERVERINFO
+        wait_until(lambda: sim.frames_sent > 3)
+        sim.pause()
+        assert sim.paused
+        time.sleep(0.2)  # frames sent before the pause: drained below
+        s.settimeout(0.5)
+        with contextlib.suppress(TimeoutError):
+            while True:
+                s.recv(65536)
+        numbers = []
+        for _ in range(2):
+            s.sendto(encode_message(MessageId.REQUEST_FRAMEOFDATA), ("127.0.0.1", sim.port))
+            data = s.recv(65536)
+            ident, _size, frame_number = struct.unpack_from("<HHi", data)  # the payload starts with i32 frame
+            assert ident == MessageId.FRAMEOFDATA
+            numbers.append(frame_number)
+            time.sleep(0.3)  # 18 frames due at 60 Hz
+        assert numbers[0] == numbers[1] and sim.paused_frames > 0
+        with pytest.raises(TimeoutError):
+            s.recv(65536)  # nothing streams
+        sim.resume()
+        s.settimeout(5)
+        ident, _size, frame_number = struct.unpack_from("<HHi", s.recv(65536))
+        assert ident == MessageId.FRAMEOFDATA and frame_number > numbers[0]  # the frames due meanwhile skipped
 
 
 def test_a_paused_motive_is_kept_over_several_idle_periods(jaw):
