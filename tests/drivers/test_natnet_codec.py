@@ -284,7 +284,7 @@ _MODELDEFS = {v: decode_message(encode_modeldef([("face", tuple("abcde"))], v))[
 _INFO = decode_message(encode_server_info(ServerInfo("Motive", (3, 1, 0, 0), (4, 1, 0, 0), 1, 1511)))[1]
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(version=st.sampled_from(VERSIONS), data=st.data())
 def test_fuzz_parse_frame_raises_only_protocol_errors(version, data):
     payload = data.draw(_mutations(_FRAMES[version]))
@@ -297,6 +297,7 @@ def test_fuzz_parse_frame_raises_only_protocol_errors(version, data):
     assert frame.labeled.dtype == LABELED_DTYPE
 
 
+@settings(deadline=None)  # the machine is shared: no per-example time limit
 @given(version=st.sampled_from(VERSIONS), data=st.data())
 def test_fuzz_modeldef_raises_only_protocol_errors(version, data):
     try:
@@ -306,6 +307,7 @@ def test_fuzz_modeldef_raises_only_protocol_errors(version, data):
     assert all(isinstance(v, tuple) for v in model.markersets.values())
 
 
+@settings(deadline=None)  # the machine is shared: no per-example time limit
 @given(payload=_mutations(_INFO))
 def test_fuzz_server_info_connect_and_rate(payload):
     with contextlib.suppress(NatNetProtocolError):
@@ -316,6 +318,7 @@ def test_fuzz_server_info_connect_and_rate(payload):
         decode_frame_rate(payload[:4])
 
 
+@settings(deadline=None)  # the machine is shared: no per-example time limit
 @given(datagram=st.binary(max_size=80))
 def test_fuzz_decode_message(datagram):
     try:

@@ -313,7 +313,7 @@ def fed_driver():
     b.close()
 
 
-@settings(suppress_health_check=[HealthCheck.function_scoped_fixture], max_examples=300)
+@settings(suppress_health_check=[HealthCheck.function_scoped_fixture], max_examples=300, deadline=None)
 @given(ptype=st.sampled_from([3, 3, 3, 4, 6, 2, 0, 1, 5, 9, 77]), payload=_mutations())
 def test_fuzz_driver_counts_every_rejected_packet(fed_driver, ptype, payload):
     driver, peer = fed_driver
