@@ -12,6 +12,7 @@ from __future__ import annotations
 import atexit
 import importlib
 import os
+import struct
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -80,6 +81,16 @@ def _names(*modules: Any) -> Any:
 # -- wire codecs ------------------------------------------------------------------------------------------
 
 
+def _fixed_latency(packet: bytes) -> bytes:
+    """A simulator frame packet with its LatencyInfo value (the time the encoding took, a clock reading) set to
+    10 us, so the seed is the same on every run (input i depends only on the seed, the target and i)."""
+    from visemespace.simulators.vicon.encode import LATENCY_NAME
+
+    name = LATENCY_NAME.encode()
+    at = packet.index(name) + len(name)
+    return packet[:at] + struct.pack("<d", 1e-5) + packet[at + 8 :]
+
+
 def vicon() -> tuple:
     from visemespace.drivers.vicon import objects, wire
     from visemespace.drivers.vicon.stream import ViconStream
@@ -90,7 +101,7 @@ def vicon() -> tuple:
     for subject in (None, "face"):
         sim = ViconSimulator(rec, subject=subject)
         session = wire.encode_packet([(wire.OBJECT_ENUMS, objects.encode_object_enums(SERVER_ENUMS))])
-        session += b"".join(sim.encode(k, rec.positions[k], k % 3 == 0) for k in range(4))
+        session += b"".join(_fixed_latency(sim.encode(k, rec.positions[k], k % 3 == 0)) for k in range(4))
         seeds.append(session)
 
     def call(data: bytes) -> None:  # as the driver: the framing, then every body through the stream's state
@@ -269,7 +280,7 @@ def journal() -> tuple:
     rec = _small_recording()
     p = _scratch(".vsj")
     p.unlink()
-    with JournalWriter(p, rate=100.0, source="vicon://127.0.0.1") as w:
+    with JournalWriter(p, rate=100.0, source="vicon://127.0.0.1", clock=lambda: 1.8e9) as w:  # not the clock
         for k in range(6):
             labels = rec.labels if k < 3 else rec.labels[:3] + ("X",)
             pos = np.nan_to_num(rec.positions[k])

@@ -30,7 +30,7 @@ import math
 import os
 import struct
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -63,15 +63,16 @@ def frame_record_size(n_markers: int) -> int:
     return n + _pad8(n)
 
 
-def header_block(labels: tuple[str, ...], units: str, rate: float | None, source: str) -> bytes:
-    """The bytes of one header block."""
+def header_block(labels: tuple[str, ...], units: str, rate: float | None, source: str,
+                 started: float | None = None) -> bytes:  # fmt: skip
+    """The bytes of one header block; ``started``: its unix time (None: now)."""
     meta = {
         "version": VERSION,
         "labels": list(labels),
         "units": units,
         "rate": rate,
         "source": source,
-        "started": time.time(),
+        "started": time.time() if started is None else started,
     }
     body = json.dumps(meta, separators=(",", ":")).encode("utf-8")
     head = HEADER_PREFIX.pack(HEADER_TAG, len(body)) + body
@@ -94,6 +95,7 @@ class JournalWriter:
         rate: the source's frame rate when known (None: the reader estimates it).
         source: the source URL, kept for reference.
         flush_interval: seconds a frame may wait in memory before it is written to the OS.
+        clock: the unix time a header's ``started`` is taken from (a fixed one makes the file reproducible).
     """
 
     def __init__(
@@ -104,12 +106,14 @@ class JournalWriter:
         rate: float | None = None,
         source: str = "",
         flush_interval: float = 0.1,
+        clock: Callable[[], float] = time.time,
     ) -> None:
         self.path = Path(path)
         self.units = units
         self.rate = rate
         self.source = source
         self.flush_interval = flush_interval
+        self.clock = clock
         self.frames = 0
         self.bytes_written = 0
         self._labels: tuple[str, ...] | None = None
@@ -148,7 +152,7 @@ class JournalWriter:
             self._first_pending = now
         if frame.labels is not self._labels:
             if frame.labels != self._labels:
-                buf += header_block(frame.labels, self.units, self.rate, self.source)
+                buf += header_block(frame.labels, self.units, self.rate, self.source, self.clock())
             self._labels = frame.labels
         t_source = frame.t_source
         if t_source is None:

@@ -7,6 +7,7 @@ RSS over 200 MiB. The full run (10^5 inputs per parser) is ``make fuzz``.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import pytest
@@ -28,3 +29,13 @@ def test_parser_survives_mutated_inputs(name: str, tmp_path: Path) -> None:
     assert r["hangs"] == 0, r["hang_inputs"]
     assert r["rss_peak_mib"] < 200.0
     assert r["ok"] + r["rejected"] == r["inputs"]
+
+
+@pytest.mark.parametrize("name", list(TARGETS))
+def test_seed_inputs_do_not_depend_on_the_clock(name: str) -> None:
+    """Input i of a run must depend only on (seed, target, i), so an input a run reports can be made again
+    later. Before: the journal seed carried the writer's clock (the header's ``started``), so every run fed
+    the journal parser other mutants (27,156 then 27,161 accepted on the same code)."""
+    first = TARGETS[name].setup()[0]
+    time.sleep(0.01)
+    assert TARGETS[name].setup()[0] == first
