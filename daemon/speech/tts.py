@@ -81,11 +81,22 @@ class Speech:
         return self.audio.shape[0] / self.sample_rate
 
 
-class _Engine:
-    """The process-wide espeak-ng instance (the library keeps global state: one synthesis at a time)."""
+def library_names() -> tuple[str, ...]:
+    """The names the default :class:`Engine` tries to load, in order: the soname, then what
+    ``ctypes.util.find_library`` finds (``libespeak-ng.so`` when it finds nothing)."""
+    return ("libespeak-ng.so.1", ctypes.util.find_library("espeak-ng") or "libespeak-ng.so")
 
-    def __init__(self) -> None:
-        self.lock = threading.Lock()
+
+#: one synthesis at a time in the process: the library keeps global state (its callback, the voice)
+_LIBRARY_LOCK = threading.Lock()
+
+
+class Engine:
+    """espeak-ng loaded from the first of ``names`` that loads (default :func:`library_names`), lazily, on the
+    first synthesis. :func:`use_engine` selects the engine the module's functions use."""
+
+    def __init__(self, names: tuple[str, ...] | None = None) -> None:
+        self.names = library_names() if names is None else tuple(names)
         self.lib: ctypes.CDLL | None = None
         self.sample_rate = 0
         self._chunks: list[bytes] = []
@@ -104,11 +115,12 @@ class _Engine:
         return 0
 
     def load(self) -> ctypes.CDLL:
+        """The library, loaded and initialised; ``TTSError`` (one line naming the Debian packages) if none of
+        ``names`` loads or it does not initialise."""
         if self.lib is not None:
             return self.lib
-        names = ["libespeak-ng.so.1", ctypes.util.find_library("espeak-ng") or "libespeak-ng.so"]
         last: OSError | None = None
-        for name in names:
+        for name in self.names:
             try:
                 lib = ctypes.CDLL(name)
                 break
@@ -129,13 +141,14 @@ class _Engine:
         rate = lib.espeak_Initialize(AUDIO_OUTPUT_SYNCHRONOUS, 0, None, INITIALIZE_PHONEME_EVENTS)
         if rate <= 0:
             raise TTSError("espeak-ng failed to initialise (is the espeak-ng-data package installed?)")
-        lib.espeak_SetSynthCallback(self._callback)
         self.lib, self.sample_rate = lib, int(rate)
         return lib
 
     def synthesize(self, text: str, voice: str, wpm: int) -> tuple[np.ndarray, list[tuple[int, str]]]:
-        with self.lock:
+        """``(audio (N,) int16, [(sample, phoneme)])`` for ``text``."""
+        with _LIBRARY_LOCK:
             lib = self.load()
+            lib.espeak_SetSynthCallback(self._callback)  # this engine's, whichever engine synthesised last
             if lib.espeak_SetVoiceByName(voice.encode()) != 0:
                 raise TTSError(f"espeak-ng has no voice {voice!r} (see `espeak-ng --voices`)")
             lib.espeak_SetParameter(PARAM_RATE, int(min(max(wpm, RATE_MIN), RATE_MAX)), 0)
@@ -149,13 +162,21 @@ class _Engine:
             return audio, list(self._events)
 
 
-_ENGINE = _Engine()
+_engine = Engine()
+
+
+def use_engine(engine: Engine) -> Engine:
+    """Make ``engine`` the one :func:`available` and :func:`synthesize` use (the ``speak`` command too);
+    returns the one used before, to put back."""
+    global _engine
+    previous, _engine = _engine, engine
+    return previous
 
 
 def available() -> bool:
-    """Whether the espeak-ng library loads and initialises."""
+    """Whether the selected engine's espeak-ng library loads and initialises."""
     try:
-        _ENGINE.load()
+        _engine.load()
     except TTSError:
         return False
     return True
@@ -179,10 +200,11 @@ def synthesize(text: str, *, voice: str = "en", wpm: int = 175) -> Speech:
     """Speak ``text`` with espeak-ng: the audio and the phonemes' times, in seconds from the audio's start."""
     if not text.strip():
         raise TTSError("nothing to say: the text is empty")
-    audio, events = _ENGINE.synthesize(text, voice, wpm)
+    engine = _engine
+    audio, events = engine.synthesize(text, voice, wpm)
     if not events:
         raise TTSError("espeak-ng reported no phonemes for this text")
-    sr = _ENGINE.sample_rate
+    sr = engine.sample_rate
     segments = events_to_segments(events, audio.shape[0], sr)
     log.info("espeak-ng: %d phonemes, %.2f s of audio", len(segments), audio.shape[0] / sr)
     return Speech(segments, audio, sr, text, voice)

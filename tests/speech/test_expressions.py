@@ -188,20 +188,26 @@ def test_animate_publish_streams_the_frames(take, tmp_path: Path) -> None:
     assert set(got[0]["fap"]) == set(model.fap_map.numbers)
 
 
-def test_speak_without_espeak_is_one_clear_line(take, tmp_path: Path, monkeypatch, capsys) -> None:
+def test_speak_without_espeak_is_one_clear_line(take, tmp_path: Path, capsys) -> None:
+    """An engine whose library names do not exist goes through the real loading code, as on a machine
+    without libespeak-ng1: ``speak`` says so in one line naming the packages, exits 2, writes nothing."""
     from visemespace.daemon.speech import tts
 
-    def missing() -> None:
-        raise tts.TTSError("espeak-ng library not found (test); install the Debian packages espeak-ng and "
-                           "libespeak-ng1")
-
-    monkeypatch.setattr(tts._ENGINE, "load", missing)
-    assert not tts.available()
+    missing = tts.Engine(("libno-such-espeak-ng-vs.so.1",))
+    with pytest.raises(tts.TTSError, match="libno-such-espeak-ng-vs"):
+        missing.load()
     mpath = tmp_path / "m.npz"
     take[0].save(mpath)
-    assert main(["speak", "hello", "--model", str(mpath), "--out", str(tmp_path / "x.fap")]) == 2
+    previous = tts.use_engine(missing)
+    try:
+        assert not tts.available()
+        rc = main(["speak", "hello", "--model", str(mpath), "--out", str(tmp_path / "x.fap")])
+    finally:
+        assert tts.use_engine(previous) is missing
+    assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "libespeak-ng1" in err[0] and not (tmp_path / "x.fap").exists()
+    assert len(err) == 1 and "libespeak-ng1" in err[0] and "libno-such-espeak-ng-vs" in err[0], err
+    assert not (tmp_path / "x.fap").exists()
 
 
 def test_animate_writes_fap1_and_fap2_as_mpeg4_players_read_them(take, tmp_path: Path) -> None:
