@@ -178,6 +178,76 @@ def natnet() -> tuple:
     return seeds, call, (nc.NatNetProtocolError,)
 
 
+ECHO_TOKEN = 0x0123456789ABCDEF  # stands in the seeds for the token the driver really sent (a clock reading)
+
+
+def natnet_echo() -> tuple:
+    """NAT_ECHOREQUEST as the server decodes it, NAT_ECHORESPONSE as the driver handles it: a driver set up
+    with ``adopt_session`` against a local socket, which has sent one echo request through its public
+    ``read`` (the idle probe). The seeds carry ``ECHO_TOKEN`` where that request's token goes; ``call``
+    puts the real token there, so input i stays the same on every run. Checked on every input: a
+    NAT_ECHORESPONSE is taken (``echo_rtt`` set, nothing counted) exactly when it is 16 bytes carrying the
+    pending token, and every other one is one more ``bad_packets``; a break of that rule is an
+    ``AssertionError``, an escape. After a taken answer the driver probes again (0.1 s), so every input
+    meets the same state: one request outstanding."""
+    import socket
+
+    from visemespace.drivers.natnet import frames, messages, wire
+    from visemespace.drivers.natnet.driver import NatNetDriver
+    from visemespace.drivers.urls import SourceURL
+
+    nc = _names(wire, messages, frames)
+    rec = _small_recording()
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    peer.bind(("127.0.0.1", 0))
+    peer.setblocking(False)
+    driver = NatNetDriver(SourceURL.parse(f"natnet://127.0.0.1:{peer.getsockname()[1]}?idle=0.2"))
+    info = nc.ServerInfo("Motive", (3, 1, 0, 0), (4, 1, 0, 0), 1000, 1511, False)
+    driver.adopt_session(info, nc.decode_message(nc.encode_modeldef([("face", rec.labels)], info.version))[1])
+    atexit.register(driver.close)
+    atexit.register(peer.close)
+    server = ("127.0.0.1", 1510)  # the address the driver's datagrams come from (the host is what it checks)
+    token = [0]
+
+    def arm() -> None:  # read until the driver's idle probe reaches the peer: its token is the pending one
+        while True:
+            driver.read(0.15)
+            try:
+                while True:
+                    message_id, payload = nc.decode_message(peer.recv(65536))
+                    if message_id == nc.MessageId.ECHO_REQUEST:
+                        token[0] = nc.decode_echo_request(payload)
+                        return
+            except BlockingIOError:  # nothing more yet: read on
+                pass
+
+    arm()
+    placeholder = struct.pack("<Q", ECHO_TOKEN)
+    seeds = [nc.encode_echo_response(ECHO_TOKEN, 123_456_789), nc.encode_echo_request(ECHO_TOKEN),
+             nc.encode_echo_response(ECHO_TOKEN, 2**64 - 1)]  # fmt: skip
+
+    def call(data: bytes) -> None:
+        if data[4:12] == placeholder:
+            data = data[:4] + struct.pack("<Q", token[0]) + data[12:]
+        if data[:2] != b"\x0d\x00":  # NAT_ECHOREQUEST as the simulator decodes it; other ids: the natnet target's
+            message_id, payload = nc.decode_message(data)
+            if message_id == nc.MessageId.ECHO_REQUEST:
+                nc.decode_echo_request(payload)
+            return
+        driver.echo_rtt = None
+        bad = driver.stats.bad_packets
+        driver.feed_datagram(data, server)  # documented: counts and drops what is bad, never raises
+        counted = driver.stats.bad_packets - bad
+        good = len(data) == 20 and data[2:4] == b"\x10\x00" and data[4:12] == struct.pack("<Q", token[0])
+        if good:
+            assert counted == 0 and driver.echo_rtt is not None, "a right echo response was not taken"
+            arm()
+        else:
+            assert counted == 1 and driver.echo_rtt is None, f"a wrong echo response counted {counted}"
+
+    return seeds, call, (nc.NatNetProtocolError,)
+
+
 def osc() -> tuple:
     from visemespace.drivers.osc.codec import OSCDecodeError, OSCFrameDecoder, OSCFrameEncoder
 
@@ -418,9 +488,9 @@ def phoneme_msgpack() -> tuple:
 
 
 _SETUPS = {
-    "vicon": vicon, "qtm": qtm, "natnet": natnet, "osc": osc, "serial": serial, "control": control,
-    "config": config, "csv": csv, "trc": trc, "journal": journal, "c3d": c3d, "c3d-ezc3d": c3d_ezc3d,
-    "model": model, "textgrid": textgrid, "lab": lab, "phn": phn, "labels-csv": labels_csv,
+    "vicon": vicon, "qtm": qtm, "natnet": natnet, "natnet-echo": natnet_echo, "osc": osc, "serial": serial,
+    "control": control, "config": config, "csv": csv, "trc": trc, "journal": journal, "c3d": c3d,
+    "c3d-ezc3d": c3d_ezc3d, "model": model, "textgrid": textgrid, "lab": lab, "phn": phn, "labels-csv": labels_csv,
     "phoneme-osc": phoneme_osc, "phoneme-msgpack": phoneme_msgpack,
 }  # fmt: skip
 _TEXT = {"control", "config", "csv", "trc", "textgrid", "lab", "phn", "labels-csv"}
