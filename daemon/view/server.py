@@ -9,8 +9,9 @@ Routes: ``GET /`` the page; ``GET /static/NAME`` its script and style; ``GET /ge
   ``pcs``, ``quality``, ``blendshapes`` when the stream has them) plus ``missed`` (frames the viewer's
   subscriber lost) or, from a file, ``index`` and ``t``;
 - ``status``: ``data`` = the daemon's ``status`` map;
-- ``source``: ``state`` (``connecting``, ``streaming``, ``silent``, ``absent``; files: ``playing``,
-  ``paused``, ``ended``) and a human ``message``;
+- ``source``: ``state`` (``connecting``, ``streaming``, ``silent``, ``absent``, ``refused``; files:
+  ``playing``, ``paused``, ``ended``) and a human ``message`` (for ``refused``: why the daemon refused the
+  viewer's handshake, as ``visemespace listen`` words it);
 - ``transport`` (files): ``playing``, ``index``, ``n_frames``, ``t``, ``duration``.
 
 The page sends ``{"cmd": "play"}``, ``{"cmd": "pause"}`` and ``{"cmd": "seek", "index": i}`` for files.
@@ -36,8 +37,9 @@ from typing import Any
 import zmq
 from aiohttp import WSMsgType, web
 
-from ..client.listen import Follower, Message
+from ..client.listen import Follower, Message, explain
 from ..client.subscriber import FapFrame, StatusMessage
+from ..publish.curve import CurveClient
 from .tracks import Track
 
 log = logging.getLogger(__name__)
@@ -55,6 +57,7 @@ class SourceState(StrEnum):
     STREAMING = "streaming"  # live: frames arriving
     SILENT = "silent"  # live: status messages but no frames (the daemon's source is idle)
     ABSENT = "absent"  # live: nothing at all (no daemon, or it stopped)
+    REFUSED = "refused"  # live: the daemon refused the handshake (CURVE keys missing, wrong or not allowed)
     PLAYING = "playing"  # file
     PAUSED = "paused"  # file
     ENDED = "ended"  # file: paused at its last frame
@@ -122,12 +125,18 @@ class Feed:
 
 
 class LiveFeed(Feed):
-    """Frames from a daemon's ZeroMQ stream, read by a :class:`Follower` thread."""
+    """Frames from a daemon's ZeroMQ stream, read by a :class:`Follower` thread.
 
-    def __init__(self, endpoint: str, *, context: zmq.Context) -> None:
+    ``curve``: the viewer's CURVE client keys (for a daemon with CURVE on). ``frames``: the frames received
+    from the daemon so far (read it on the event loop's thread, or after :meth:`stop`).
+    """
+
+    def __init__(self, endpoint: str, *, context: zmq.Context, curve: CurveClient | None = None) -> None:
         super().__init__()
         self.endpoint = endpoint
         self.context = context
+        self.curve = curve
+        self.frames = 0
         self.state = SourceState.CONNECTING
         self.message = f"waiting for the daemon at {endpoint}"
         self.last_frame = 0.0
@@ -156,7 +165,7 @@ class LiveFeed(Feed):
             with contextlib.suppress(RuntimeError):  # the loop closed while the thread was stopping
                 loop.call_soon_threadsafe(self.handle, msg)
 
-        self.follower = Follower(self.endpoint, deliver, context=self.context)
+        self.follower = Follower(self.endpoint, deliver, context=self.context, curve=self.curve)
         self.follower.start()
 
     async def stop(self) -> None:
@@ -166,7 +175,7 @@ class LiveFeed(Feed):
     def _set_state(self, state: SourceState, message: str) -> None:
         if state != self.state or message != self.message:
             self.state, self.message = state, message
-            log.info("source %s: %s", state, message)
+            log.log(logging.WARNING if state is SourceState.REFUSED else logging.INFO, "source %s: %s", state, message)
             self.emit({"type": "source", "state": state, "message": message})
 
     def handle(self, msg: Message | None) -> None:
@@ -174,6 +183,7 @@ class LiveFeed(Feed):
         now = time.monotonic()
         if isinstance(msg, FapFrame):
             self.last_frame = self.last_any = now
+            self.frames += 1
             frame: dict[str, Any] = {
                 "type": "frame", "seq": msg.seq, "t_source": msg.t_source, "t_recv": msg.t_recv,
                 "t_pub": msg.t_pub, "faps": {str(k): v for k, v in msg.faps.items()}, "pcs": msg.pcs,
@@ -191,6 +201,11 @@ class LiveFeed(Feed):
             self.emit({"type": "status", "data": msg.data})
         if self.follower is not None and self.follower.error is not None:
             self._set_state(SourceState.ABSENT, f"the viewer's subscriber failed: {self.follower.error}")
+            return
+        refusal = self.follower.refusal if self.follower is not None else None
+        if refusal is not None:  # None again once a handshake succeeds
+            self._set_state(SourceState.REFUSED, f"the daemon at {self.endpoint} refused the viewer: "
+                                                 f"{explain(refusal, self.curve is not None)}")
             return
         since_any = now - (self.last_any or self.started)
         if since_any >= ABSENT_AFTER:

@@ -1,4 +1,7 @@
-"""``visemespace view [SOURCE]``: the live browser view of the daemon's stream, or of a file."""
+"""``visemespace view [SOURCE]``: the live browser view of the daemon's stream, or of a file.
+
+``--server-key FILE --client-key FILE`` subscribe to a CURVE daemon (the same options as ``listen``).
+"""
 
 from __future__ import annotations
 
@@ -7,6 +10,7 @@ import sys
 from pathlib import Path
 
 from ...client.subscriber import DEFAULT_ENDPOINT
+from ..options import add_curve_arguments, curve_client
 
 HELP = "a local web page showing the face, FAPs and status live (from the daemon, or a .fap/.vsj/C3D/CSV file)"
 
@@ -24,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to bind (default 127.0.0.1: this machine only)")
     parser.add_argument("--loop", action="store_true", help="files: play again from the start at the end")
+    add_curve_arguments(parser)
 
 
 def is_endpoint(source: str) -> bool:
@@ -39,13 +44,16 @@ def run(args: argparse.Namespace) -> int:
 
     if not 0 <= args.port <= 65535:
         raise UsageError(f"--port must be 0-65535, got {args.port}")
+    curve = curve_client(args)  # a bad key file fails here, before anything is loaded or bound
+    if curve is not None and not is_endpoint(args.source):
+        raise UsageError("--server-key/--client-key are for a live daemon, not a file")
     model_path = args.model or BUNDLED_MODEL
     model = Model.load(model_path)
     if is_endpoint(args.source):
         import zmq
 
-        feed: LiveFeed | FilePlayer = LiveFeed(args.source, context=zmq.Context.instance())
-        what = f"live stream {args.source}"
+        feed: LiveFeed | FilePlayer = LiveFeed(args.source, context=zmq.Context.instance(), curve=curve)
+        what = f"live stream {args.source}" + (" (CURVE)" if curve is not None else "")
     else:
         track = load_track(args.source, model)
         feed = FilePlayer(track, loop=args.loop)

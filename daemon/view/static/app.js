@@ -441,7 +441,7 @@
     const rate = viewer.arrivals.length > 1 ? (viewer.arrivals.length - 1) * 1000 /
       Math.max(1, viewer.arrivals[viewer.arrivals.length - 1] - viewer.arrivals[0]) : 0;
     const rows = [
-      ["source", `${viewer.state}`],
+      ["source", viewer.state === "refused" ? `refused: ${viewer.message}` : `${viewer.state}`],
       ["frames", `${viewer.frames} (${rate.toFixed(1)}/s)`],
       ["seq", m ? String(m.seq) : "-"],
     ];
