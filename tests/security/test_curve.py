@@ -7,9 +7,13 @@ cases is plain pyzmq (an independent client), the allowed one the project's Subs
 
 from __future__ import annotations
 
+import json
 import logging
+import signal
+import subprocess
+import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import msgpack
@@ -26,6 +30,8 @@ from visemespace.daemon.config import ConfigError, ControlConfig, ZmqConfig, par
 from visemespace.daemon.publish.curve import CurveClient
 from visemespace.daemon.publish.zmq import is_local
 from visemespace.daemon.service.service import Service
+
+DATA_C3D = Path(__file__).resolve().parents[2] / "daemon" / "data" / "jaw.c3d"
 
 pytestmark = pytest.mark.skipif(not zmq.has("curve"), reason="libzmq without CURVE")
 
@@ -284,3 +290,108 @@ def test_a_retry_that_fails_with_less_detail_does_not_hide_why() -> None:
     assert merge_refusal(Refusal.NOT_ALLOWED, Refusal.FAILED) is Refusal.NOT_ALLOWED
     assert merge_refusal(Refusal.FAILED, Refusal.MECHANISM) is Refusal.MECHANISM  # more detail wins
     assert merge_refusal(Refusal.MECHANISM, Refusal.NOT_ALLOWED) is Refusal.NOT_ALLOWED  # a tie: the newer
+
+
+# --- visemespace view as a CURVE client ----------------------------------------------------------------------
+def _page_messages(url: str, until: Callable[[dict], bool], timeout: float = 30.0) -> list[dict]:
+    """The view server's WebSocket messages (decoded JSON) up to the first one ``until`` accepts."""
+    import asyncio
+
+    import aiohttp
+
+    async def session() -> list[dict]:
+        msgs: list[dict] = []
+        deadline = time.monotonic() + timeout
+        async with aiohttp.ClientSession() as s, s.ws_connect(url + "ws") as ws:
+            while not msgs or not until(msgs[-1]):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AssertionError(f"the page was not sent what was waited for; last: {msgs[-3:]}")
+                msgs.append(json.loads((await ws.receive(timeout=left)).data))
+        return msgs
+
+    return asyncio.run(session())
+
+
+def test_view_with_the_right_keys_shows_the_stream(service: Service, keys: Path) -> None:
+    """The command end to end: `visemespace view ENDPOINT --server-key --client-key` in its own process, its
+    page's WebSocket read with aiohttp's client."""
+    k = keys / "keys"
+    proc = subprocess.Popen([sys.executable, "-m", "visemespace.daemon", "view", service.endpoints["zmq"],
+                             "--port", "0", "--server-key", str(k / "server.key"),
+                             "--client-key", str(k / "clients" / "renderer.key_secret")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        url = proc.stdout.readline().strip()
+        assert url.startswith("http://127.0.0.1:"), url
+        counted: list[int] = []
+
+        def thirty_frames(m: dict) -> bool:
+            assert not (m["type"] == "source" and m["state"] == "refused"), m
+            if m["type"] == "frame":
+                counted.append(m["seq"])
+            return len(counted) >= 30
+
+        msgs = _page_messages(url, thirty_frames)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    assert "(CURVE)" in err
+    assert any(m["type"] == "source" and m["state"] == "streaming" for m in msgs)
+    assert len(counted) == 30 and all(isinstance(s, int) for s in counted)
+
+
+@pytest.mark.parametrize("case", ["allowed", "stranger"])
+def test_view_server_counts_frames_or_shows_the_refusal(zmq_ctx, service: Service, keys: Path, caplog,
+                                                        case: str) -> None:
+    from visemespace.daemon.client.listen import explain
+    from visemespace.daemon.client.subscriber import Refusal
+    from visemespace.daemon.view.geometry import geometry
+    from visemespace.daemon.view.server import LiveFeed, ViewServer
+
+    k = keys / "keys"
+    client_key = (k / "clients" / "renderer.key_secret" if case == "allowed"
+                  else keys / "stranger" / "stranger.key_secret")
+    curve = CurveClient.load(k / "server.key", client_key)
+    feed = LiveFeed(service.endpoints["zmq"], context=zmq_ctx, curve=curve)
+    server = ViewServer(feed, geometry(service.model, "model"), port=0)
+    url = server.start_thread()
+    try:
+        with caplog.at_level(logging.WARNING):
+            if case == "allowed":
+                msgs = _page_messages(url, lambda m: m["type"] == "frame" and m["seq"] is not None)
+            else:
+                msgs = _page_messages(url, lambda m: m["type"] == "source" and m["state"] == "refused")
+    finally:
+        server.stop_thread()
+    if case == "allowed":
+        assert feed.frames >= 1
+        assert msgs[-1]["type"] == "frame"
+    else:
+        assert feed.frames == 0
+        why = explain(Refusal.NOT_ALLOWED, True)
+        assert msgs[-1]["message"] == f"the daemon at {service.endpoints['zmq']} refused the viewer: {why}"
+        assert why in caplog.text  # in the log as well as on the page
+        assert not any(m["type"] == "frame" for m in msgs)
+
+
+def test_view_key_files_that_cannot_be_used_are_one_clear_error(keys: Path, tmp_path: Path, capsys) -> None:
+    k = keys / "keys"
+    garbage = tmp_path / "garbage.key"
+    garbage.write_text("not a certificate\n")
+    client = str(k / "clients" / "renderer.key_secret")
+    cases = [
+        (["tcp://127.0.0.1:1", "--server-key", str(k / "server.key")], "--server-key and --client-key go together"),
+        (["tcp://127.0.0.1:1", "--server-key", str(garbage), "--client-key", client],
+         f"cannot read CURVE key file {garbage}"),
+        ([str(DATA_C3D), "--server-key", str(k / "server.key"), "--client-key", client],
+         "--server-key/--client-key are for a live daemon, not a file"),
+    ]
+    for flags, message in cases:
+        status = main(["view", "--port", "0", *flags])
+        err = capsys.readouterr().err
+        assert status == 2, (flags, err)
+        lines = err.splitlines()
+        assert len(lines) == 1 and lines[0].startswith("visemespace view: error: ") and message in lines[0], err
