@@ -14,7 +14,9 @@ process is the source and the subscriber. Data: the bundled jaw take and model (
 
 Environment (for experiments): ``BENCH_PARTS`` = comma list of ``latency``, ``cpu``, ``lossless`` (default
 all three); ``BENCH_SWITCH_INTERVAL`` = the daemon's ``[pipeline] switch_interval``; ``BENCH_BATCH_FRAMES`` =
-the drained-frame count from which the worker batches.
+the drained-frame count from which the worker batches; ``BENCH_RT`` = N runs every child under SCHED_FIFO N
+and this process one above; ``BENCH_CHILD_PREFIX`` = a command the children run under (e.g. ``nice -n -10``);
+``BENCH_FACE_OUTPUTS`` = which of ``blend,livelink,vmc,lsl`` a ``daemon-all`` child turns on (default all).
 """
 
 from __future__ import annotations
@@ -57,7 +59,8 @@ def can_fifo(prio: int = 10) -> bool:
 
 def enter_realtime() -> str:
     """With ``BENCH_RT``, put this process (source and subscriber) under SCHED_FIFO one above the children,
-    so what the figures show is the daemon, not this process waiting for a core; '' or why it could not."""
+    so what the figures show is the daemon, not this process waiting for a core. Returns the scheduling in
+    use, for the report; exits with one line when SCHED_FIFO is not permitted."""
     prio = realtime_priority()
     if not prio:
         return "default scheduling (BENCH_RT=N runs the children under SCHED_FIFO N)"
