@@ -394,9 +394,8 @@ def test_a_paused_simulator_sends_no_frames_and_serves_the_frame_of_the_pause(ja
         wait_until(lambda: sim.frames_sent > 3)
         sim.pause()
         assert sim.paused
-        time.sleep(0.2)  # frames sent before the pause: drained below
         s.settimeout(0.5)
-        with contextlib.suppress(TimeoutError):
+        with contextlib.suppress(TimeoutError):  # frames sent before the pause: until 0.5 s of quiet
             while True:
                 s.recv(65536)
         numbers = []
